@@ -353,7 +353,7 @@ class PartyDaemon:
         try:
             if any(e is None for e in entries):
                 raise ProtocolError("scheduled a request this party does not hold")
-            outputs = run_party(self.session, self.config.deployment, session_id, self.index, _batch_program,
+            outputs, stats = run_party(self.session, self.config.deployment, session_id, self.index, _batch_program,
                                 entries, self.model, presence=self.presence, timeout_s=self.config.op_timeout_s,
                                 ready_timeout_s=self.config.op_timeout_s,
                                 parameters=self.model.parameters() if self.model is not None else "")
@@ -372,7 +372,8 @@ class PartyDaemon:
                       messages.encode_result(bytes.fromhex(rid), self.index, outs))
             self.served += 1
         log.info(_kv(event="batch_done", session=session_id.hex()[:16], requests=len(request_ids),
-                     ms=round((time.perf_counter() - started) * 1e3, 2)))
+                     ms=round((time.perf_counter() - started) * 1e3, 2), ids=",".join(r[:16] for r in request_ids),
+                     stats=json.dumps(stats, separators=(",", ":"))))
 
 
 def _batch_program(ctx, entries, model):
@@ -404,7 +405,19 @@ def _batch_program(ctx, entries, model):
         if outputs[k] is None:
             with ctx.label(header.program):
                 outputs[k] = REGISTRY[header.program].fn(shares_per_request[k], header.params)
-    return [[(name, io.output_for_client(y), y.frac) for name, y in outs.items()] for outs in outputs]
+    results = [[(name, io.output_for_client(y), y.frac) for name, y in outs.items()] for outs in outputs]
+    return results, _public_stats(ctx)
+
+
+def _public_stats(ctx) -> dict:
+    """This party's public cost of a session: rounds, bytes and wall ms per phase, bytes per peer.
+
+    Counts and times only (the same figures the benchmarks print), for the `batch_done` log line
+    from which the demo's report attributes MPC cost to each UAV request.
+    """
+    m = ctx.meter
+    return {"rounds": m.total.rounds, "bytes": m.total.bytes_sent, "bytes_to": dict(m.bytes_to),
+            "phases": m.phase_summary(2)}
 
 
 def serve_forever(config: DaemonConfig) -> None:

@@ -8,6 +8,7 @@ communication by phase by opening their own label around a block of ops.
 from __future__ import annotations
 
 import contextlib
+import time
 from collections import defaultdict
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -32,6 +33,8 @@ class Meter:
     by_label: dict[str, Counter] = field(default_factory=lambda: defaultdict(Counter))
     bytes_to: dict[int, int] = field(default_factory=lambda: defaultdict(int))
     total: Counter = field(default_factory=Counter)
+    seconds_by_label: dict[str, float] = field(default_factory=lambda: defaultdict(float))
+    """Wall seconds spent inside each label path (nested paths are counted in their parents too)."""
     _stack: list[str] = field(default_factory=list)
 
     @property
@@ -45,9 +48,12 @@ class Meter:
     @contextlib.contextmanager
     def label(self, name: str) -> Iterator[None]:
         self._stack.append(name)
+        path = self.path
+        started = time.perf_counter()
         try:
             yield
         finally:
+            self.seconds_by_label[path] += time.perf_counter() - started
             self._stack.pop()
 
     def record_round(self, sent: dict[int, int]) -> None:
@@ -70,3 +76,17 @@ class Meter:
         for path, counter in self.by_label.items():
             out["/".join(path.split("/")[:depth])].add(counter)
         return dict(out)
+
+    def phase_summary(self, depth: int = 2) -> dict[str, dict[str, float]]:
+        """Public per-phase figures (rounds, bytes sent, wall ms) by the first `depth` label components.
+
+        Only counts and times: what a party may log and a benchmark may report (no share values).
+        """
+        out: dict[str, dict[str, float]] = {}
+        for name, counter in self.by_prefix(depth).items():
+            out[name] = {"rounds": counter.rounds, "bytes": counter.bytes_sent, "messages": counter.messages}
+        for path, seconds in self.seconds_by_label.items():
+            parts = path.split("/")
+            if len(parts) <= depth:
+                out.setdefault(path, {"rounds": 0, "bytes": 0, "messages": 0})["ms"] = round(seconds * 1e3, 3)
+        return out

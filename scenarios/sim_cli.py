@@ -56,6 +56,13 @@ def run(
                                                   "temporary directory.")] = None,
     insecure_mavlink: Annotated[bool, typer.Option("--insecure-mavlink", help="No MAVLink signing: anyone who "
                                                    "reaches the ports can command the UAVs. Tests only.")] = False,
+    trace: Annotated[Path | None, typer.Option("--trace", help="Write the ground-truth trace (JSONL: positions, "
+                                               "power, energy, obstacles, no-fly zones, collisions) here; see "
+                                               "scenarios/trace.py.")] = None,
+    trace_hz: Annotated[float, typer.Option("--trace-hz", min=0.1, max=100.0, help="Trace samples per simulated "
+                                            "second.")] = 10.0,
+    quiet: Annotated[bool, typer.Option("--quiet", help="No per-second status lines (the final report "
+                                        "only).")] = False,
 ) -> None:
     """Run the world and print a one-line status per UAV every simulated second."""
     from scenarios.demo_flight import DemoFlight
@@ -93,6 +100,11 @@ def run(
             typer.echo(f"MAVLink uav-{i}: udp {host}:{port} system id {i + 1} "
                        f"({'signed' if swarm.signed else 'UNSIGNED'})")
     flight = None if idle else DemoFlight(sim)
+    tracer = None
+    if trace is not None:
+        from scenarios.trace import TraceWriter
+
+        tracer = TraceWriter(trace, sim, trace_hz)
     status_every = round(1.0 / MAVLINK_SERVICE_S) if swarm is not None else 1
     ticks = 0
 
@@ -100,11 +112,15 @@ def run(
         nonlocal ticks
         if swarm is not None:
             swarm.service()
+        if tracer is not None:
+            tracer.maybe_write(s)
         ticks += 1
         if ticks % status_every:
             return
         if flight is not None:
             flight(s)
+        if quiet:
+            return
         typer.echo(f"t={s.time:7.1f} s")
         for state in s.states():
             typer.echo("  " + state.status_line())
@@ -123,6 +139,8 @@ def run(
     except KeyboardInterrupt:  # Ctrl-C / SIGINT / SIGTERM: stop cleanly and still report
         typer.echo(f"interrupted at t={sim.time:.1f} s; collisions {int(sim.collisions.sum())}")
     finally:
+        if tracer is not None:
+            tracer.close(sim)
         if swarm is not None:
             swarm.close()
         _remove(run_keys)

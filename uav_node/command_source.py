@@ -53,6 +53,8 @@ class SourceResult:
     generated_tokens: int | None = None  # including the end-of-text token when one was produced
     truncated_prompt: bool = False
     upload_bytes: list[int] | None = None  # secure: request bytes sent to each party
+    result_bytes: list[int] | None = None  # secure: result bytes received from each party
+    request_id: str | None = None  # secure: the request's public id (joins the parties' batch_done log lines)
 
 
 @runtime_checkable
@@ -131,7 +133,9 @@ class SecureSource(_TokenizerMixin):
         body = out[: out.index(self.eos_id)] if self.eos_id in out else out
         text = self.tokenizer.decode(body, skip_special_tokens=False)
         timings["reconstruct_detokenize"] = _ms(t2)
-        return SourceResult(text, timings, len(ids), len(out), truncated, list(self.client.last.upload_bytes))
+        last = self.client.last
+        return SourceResult(text, timings, len(ids), len(out), truncated, list(last.upload_bytes),
+                            list(last.result_bytes), last.request_id)
 
     def close(self) -> None:
         self.client.close()

@@ -30,10 +30,16 @@ class MpcRequestError(ProtocolError):
 
 @dataclass
 class CallStats:
-    """What one call cost the client: bytes uploaded per party and wall time."""
+    """What one call cost the client: bytes uploaded to and received from each party, and wall time.
+
+    `request_id` (public: it names the request on the wire) lets a report join this call with the
+    parties' `batch_done` log lines.
+    """
 
     upload_bytes: list[int] = field(default_factory=list)
+    result_bytes: list[int] = field(default_factory=lambda: [0, 0, 0])
     seconds: float = 0.0
+    request_id: str = ""
 
 
 class MpcClient:
@@ -83,7 +89,7 @@ class MpcClient:
                     if time.monotonic() > deadline:
                         raise MpcRequestError(f"party {p} is not subscribed to requests")
                     time.sleep(0.001)
-            self.last = CallStats()
+            self.last = CallStats(request_id=rid)
             for p, pub in enumerate(pubs):
                 payload = messages.encode_request(deployment=self.deployment, client=self.name,
                                                   request_id=request_id, program=program, params=params or {},
@@ -105,6 +111,7 @@ class MpcClient:
                     report = messages.decode_error(payload)
                     raise MpcRequestError(f"party {party} reports: {report.reason}")
                 results[party] = messages.decode_result(payload, request_id, party)
+                self.last.result_bytes[party] = len(payload)
         finally:
             for entity in subs + pubs:
                 entity.undeclare()

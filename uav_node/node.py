@@ -678,7 +678,7 @@ class UavNode:
             rec["completed"] = {"cycle": done.cycle, "command": done.text,
                                 "after_s": _r(done.completed_at - done.started_at, 2)}
         notes += self.mission.update(v, peers)
-        rec.update({"t_mission": _r(self.mission.mission_time, 2), **self.mission.status(),
+        rec.update({"t_mission": _r(self.mission.mission_time, 2), "t_vehicle": _r(v.t, 3), **self.mission.status(),
                     "position": [_r(x, 2) for x in v.position], "velocity": [_r(x, 2) for x in v.velocity],
                     "battery_pct": v.battery_pct, "landed": v.landed, "armed": v.armed,
                     "peers": {k: {"position": [_r(x, 2) for x in p.position], "reached": p.reached,
@@ -750,6 +750,7 @@ class UavNode:
             timings[k] = x
         rec.update(command=result.text, prompt_tokens=result.prompt_tokens, generated_tokens=result.generated_tokens,
                    truncated_prompt=result.truncated_prompt, upload_bytes=result.upload_bytes,
+                   result_bytes=result.result_bytes, request_id=result.request_id,
                    agrees_with_expert=result.text == rec["expert"])
         t = time.perf_counter()
         try:
