@@ -94,7 +94,8 @@ def test_argmax_one_hot_first_occurrence_on_ties():
 def test_argmax_vocabulary_sized_rows_and_rounds():
     torch.manual_seed(11)
     x = torch.randn(3, 2048) * 4
-    levels = math.ceil(math.log2(2048))
+    plan = compare.fan_ins(2048, rows=3, argmax=True)
+    expected_rounds, _ = compare.tournament_cost(plan, 2048, 3, argmax=True)
 
     def prog(p):
         xs = _shared(p, x)
@@ -106,7 +107,46 @@ def test_argmax_vocabulary_sized_rows_and_rounds():
     onehot, rounds = run_local(prog)[0]
     assert torch.equal(onehot.argmax(-1), _fixed(x).argmax(-1))
     assert torch.equal(onehot.sum(-1), torch.ones(3, dtype=torch.int64))
-    assert rounds == levels * (8 + 2) + levels * 2
+    assert rounds == expected_rounds
+    # the k-ary tournament: far fewer rounds than the 12 per halving of a binary one
+    assert len(plan) < math.ceil(math.log2(2048)) and rounds <= 60
+
+
+@pytest.mark.parametrize("fan_in", [2, 3, 4, 7, 16])
+def test_kary_argmax_and_max_equal_torch_with_ties_to_the_lowest_index(fan_in, monkeypatch):
+    """Every fan-in, with rows full of ties and widths that leave a short last group."""
+    monkeypatch.setattr(compare, "fan_ins", lambda n, rows=1, argmax=False: _fixed_plan(n, fan_in))
+    torch.manual_seed(fan_in)
+    x = torch.randint(-3, 3, (6, 37)).to(torch.float64)  # few distinct values: many ties
+    x[0] = 2.0  # all equal
+    x[1, 36] = 9.0  # the maximum in the padded last group
+    x[2, 0] = 9.0
+
+    def prog(p):
+        xs = _shared(p, x)
+        return io.reveal(compare.argmax(xs)), decode(io.reveal(compare.maximum(xs, keepdim=True)))
+
+    onehot, m = run_local(prog)[0]
+    assert torch.equal(onehot, torch.nn.functional.one_hot(x.argmax(-1), 37))  # torch: first maximal index
+    assert torch.equal(m, x.amax(-1, keepdim=True))
+
+
+def _fixed_plan(n: int, k: int) -> list[int]:
+    plan, m = [], n
+    while m > 1:
+        plan.append(min(k, m))
+        m = -(-m // min(k, m))
+    return plan
+
+
+def test_fan_ins_trade_rounds_against_comparisons():
+    one = compare.fan_ins(2048, rows=1, argmax=True)
+    many = compare.fan_ins(2048, rows=64, argmax=True)
+    assert math.prod(one) >= 2048 and math.prod(many) >= 2048
+    assert len(one) < len(many)  # a bigger batch affords fewer comparisons per row: more, narrower levels
+    assert compare.fan_ins(1) == [] and compare.fan_ins(2) == [2]
+    rounds, pairs = compare.tournament_cost([2] * 3, 8, 1, argmax=False)
+    assert (rounds, pairs) == (3 * 10, 4 + 2 + 1)
 
 
 @settings(max_examples=15, deadline=None)
