@@ -1,8 +1,10 @@
 """`privswarm bench gpt2`: secure GPT-2 prefill and generation, by phase, beside plaintext transformers.
 
 Random weights of the named shape (seeded, so every party process rebuilds the
-same model), shared by party 0 as the model owner; a random prompt one-hot
-shared by party 1 (standing in for the UAV).  Reports prefill seconds, seconds
+same model), or a saved model directory given as the config (the shipped command
+model: `--config command_model/default`, compared with its MPC-aware plaintext
+run), shared by party 0 as the model owner; a batch of random prompt one-hots
+shared by party 1 (standing in for the UAVs).  Reports prefill seconds, seconds
 per generated token, rounds and bytes per party by phase (embedding, attention,
 MLP, LayerNorm, LM head, argmax), peak RSS, and plaintext transformers'
 prefill and per-token time on the same weights in the same run.
@@ -36,11 +38,26 @@ SEED = 1234
 _BUILD_LOCK = threading.Lock()
 
 
+def _is_model_dir(config: str) -> bool:
+    return config not in CONFIGS and (Path(config) / "config.json").is_file()
+
+
+def _shape(config: str) -> dict[str, int]:
+    if not _is_model_dir(config):
+        return CONFIGS[config]
+    from transformers import GPT2Config
+
+    cfg = GPT2Config.from_pretrained(config, local_files_only=True)
+    return {k: getattr(cfg, k) for k in CONFIGS["tiny"]}
+
+
 def build_model(config: str):
-    """The benchmark's model: transformers' own initialisation from a fixed seed (global RNG, hence the lock
-    when three in-process parties build it at once)."""
+    """The benchmark's model: a saved model directory, or transformers' own initialisation from a fixed seed
+    (global RNG, hence the lock when three in-process parties build it at once)."""
     from transformers import GPT2Config, GPT2LMHeadModel
 
+    if _is_model_dir(config):
+        return GPT2LMHeadModel.from_pretrained(config, local_files_only=True, attn_implementation="eager").eval()
     with _BUILD_LOCK:
         torch.manual_seed(SEED)
         cfg = GPT2Config(**CONFIGS[config], activation_function="gelu_new")
@@ -52,9 +69,9 @@ def _weights(model) -> dict[str, torch.Tensor]:
             if not k.endswith((".attn.bias", ".attn.masked_bias"))}
 
 
-def _prompt(config: str, prompt_len: int) -> torch.Tensor:
+def _prompt(config: str, prompt_len: int, batch: int = 1) -> torch.Tensor:
     g = torch.Generator().manual_seed(SEED + 1)
-    return torch.randint(0, CONFIGS[config]["vocab_size"], (1, prompt_len), generator=g)
+    return torch.randint(0, _shape(config)["vocab_size"], (batch, prompt_len), generator=g)
 
 
 def _phase_of(path: str) -> str:
@@ -64,7 +81,18 @@ def _phase_of(path: str) -> str:
     return "other"
 
 
-def _party_program(party: Party, config: str, prompt_len: int, new_tokens: int, public: bool) -> dict:
+def _op_of(path: str) -> str:
+    """The phase and the first protocol below it, e.g. "attention/softmax" (finer than _phase_of)."""
+    parts = path.split("/")
+    for k, part in enumerate(parts):
+        if part in PHASES:
+            below = [q for q in parts[k + 1:] if q != part]
+            return f"{part}/{below[0]}" if below else part
+    return "other"
+
+
+def _party_program(party: Party, config: str, prompt_len: int, new_tokens: int, public: bool,
+                   batch: int = 1) -> dict:
     from parties.gpt2 import GPT2Shape, SecureGPT2
 
     torch.set_num_threads(1)
@@ -77,51 +105,62 @@ def _party_program(party: Party, config: str, prompt_len: int, new_tokens: int, 
         with party.label("weights"):
             shared = {k: io.share_from_party(party, 0, v, v.shape) for k, v in weights.items()}
     del weights
-    ids = _prompt(config, prompt_len)
-    vocab = CONFIGS[config]["vocab_size"]
+    ids = _prompt(config, prompt_len, batch)
+    vocab = _shape(config)["vocab_size"]
     onehot = torch.nn.functional.one_hot(ids, vocab).to(torch.int64)
     with party.label("input"):
         prompt = io.share_from_party(party, 1, onehot, onehot.shape, frac=0)
     from transformers import GPT2Config
 
-    secure = SecureGPT2(party, GPT2Shape.from_hf(GPT2Config(**CONFIGS[config])), shared)
+    secure = SecureGPT2(party, GPT2Shape.from_hf(GPT2Config(**_shape(config))), shared)
     before = {k: (v.rounds, v.bytes_sent) for k, v in party.meter.by_label.items()}
-    tokens = secure.generate(prompt, [prompt_len], new_tokens)
+    tokens = secure.generate(prompt, [prompt_len] * batch, new_tokens)
     by_phase: dict[str, dict[str, int]] = {}
+    by_op: dict[str, dict[str, int]] = {}
     for path, counter in party.meter.by_label.items():
         r0, b0 = before.get(path, (0, 0))
         if counter.rounds - r0 == 0 and counter.bytes_sent - b0 == 0:
             continue
         top = "prefill" if path.startswith("prefill") else "decode" if path.startswith("decode") else "other"
-        key = f"{top}/{_phase_of(path)}"
-        entry = by_phase.setdefault(key, {"rounds": 0, "bytes": 0})
-        entry["rounds"] += counter.rounds - r0
-        entry["bytes"] += counter.bytes_sent - b0
+        for table, key in ((by_phase, f"{top}/{_phase_of(path)}"), (by_op, f"{top}/{_op_of(path)}")):
+            entry = table.setdefault(key, {"rounds": 0, "bytes": 0})
+            entry["rounds"] += counter.rounds - r0
+            entry["bytes"] += counter.bytes_sent - b0
     revealed = io.reveal(tokens)
     return {
         "party": party.index,
         "timings": secure.timings,
+        "step_rounds": secure.step_rounds,
         "by_phase": by_phase,
+        "by_op": by_op,
         "tokens": revealed.tolist(),
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
 
 
-def _plaintext(config: str, prompt_len: int, new_tokens: int) -> dict:
+def _plaintext(config: str, prompt_len: int, new_tokens: int, batch: int = 1) -> dict:
+    """transformers on the same weights and prompts; a saved model runs with the MPC-aware functions
+    (command_model.mpc_aware), the functions the parties compute, so its tokens must equal theirs."""
     model = build_model(config)
-    ids = _prompt(config, prompt_len)
+    if _is_model_dir(config):
+        from command_model import mpc_aware
+
+        mpc_aware.install(model)
+    ids = _prompt(config, prompt_len, batch)
     with torch.no_grad():
         start = time.perf_counter()
         out = model(ids, use_cache=True)
         prefill = time.perf_counter() - start
         past, nxt, tokens, steps = out.past_key_values, out.logits[:, -1].argmax(-1, keepdim=True), [], []
         for _ in range(new_tokens):
-            tokens.append(int(nxt))
+            tokens.append(nxt[:, 0].tolist())
             start = time.perf_counter()
             out = model(nxt, past_key_values=past, use_cache=True)
             steps.append(time.perf_counter() - start)
             past, nxt = out.past_key_values, out.logits[:, -1].argmax(-1, keepdim=True)
-    return {"prefill_s": prefill, "per_token_s": statistics.median(steps), "tokens": tokens}
+    rows = [[step[k] for step in tokens] for k in range(batch)]
+    return {"prefill_s": prefill, "per_token_s": statistics.median(steps), "tokens": rows,
+            "functions": "mpc-aware" if _is_model_dir(config) else "exact"}
 
 
 def _process_entry(spec: dict, stack: contextlib.ExitStack) -> dict:
@@ -131,13 +170,17 @@ def _process_entry(spec: dict, stack: contextlib.ExitStack) -> dict:
     party = spec["party"]
     session, presence = open_party_session(spec, stack, party, spec["addresses"], tls=True)
     return run_party(session, DEPLOYMENT, bytes.fromhex(spec["sid"]), party, _party_program, spec["config"],
-                     spec["prompt"], spec["new_tokens"], spec["public"], presence=presence, timeout_s=900.0)
+                     spec["prompt"], spec["new_tokens"], spec["public"], spec["batch"], presence=presence,
+                     timeout_s=900.0)
 
 
 def run_gpt2_benchmark(config: str = "small", prompt_len: int = 32, new_tokens: int = 16, parties: str = "processes",
-                       public_weights: bool = False, json_path: Path | None = None) -> dict:
-    if config not in CONFIGS:
-        raise ValueError(f"unknown config '{config}' (choose from {sorted(CONFIGS)})")
+                       public_weights: bool = False, json_path: Path | None = None, batch: int = 1) -> dict:
+    """`config` is a shape name (random weights) or a saved GPT-2 directory (e.g. command_model/default)."""
+    if config not in CONFIGS and not _is_model_dir(config):
+        raise ValueError(f"unknown config '{config}' (choose from {sorted(CONFIGS)} or give a model directory)")
+    if batch < 1:
+        raise ValueError("batch must be at least 1")
     torch.set_num_threads(1)
     from transformers import GPT2Config, GPT2LMHeadModel  # noqa: F401  (lazy import: resolve before threads start)
 
@@ -145,7 +188,7 @@ def run_gpt2_benchmark(config: str = "small", prompt_len: int = 32, new_tokens: 
     if parties == "inprocess":
         from protocol.runner import run_local
 
-        results = run_local(_party_program, config, prompt_len, new_tokens, public_weights, timeout_s=900.0)
+        results = run_local(_party_program, config, prompt_len, new_tokens, public_weights, batch, timeout_s=900.0)
     elif parties == "processes":
         from protocol.bench_processes import dev_pki, free_addresses, run_party_processes
         from protocol.party import new_session_id
@@ -154,11 +197,12 @@ def run_gpt2_benchmark(config: str = "small", prompt_len: int = 32, new_tokens: 
             pki = dev_pki(Path(tmp) / "pki")
             addresses, sid = free_addresses(3), new_session_id().hex()
             specs = [{"party": i, "addresses": addresses, "sid": sid, "pki": pki, "config": config,
-                      "prompt": prompt_len, "new_tokens": new_tokens, "public": public_weights} for i in range(3)]
+                      "prompt": prompt_len, "new_tokens": new_tokens, "public": public_weights, "batch": batch}
+                     for i in range(3)]
             results = run_party_processes("parties.bench_gpt2:_process_entry", specs, Path(tmp), timeout_s=3600.0)
     else:
         raise ValueError("parties must be 'inprocess' or 'processes'")
-    plain = _plaintext(config, prompt_len, new_tokens)
+    plain = _plaintext(config, prompt_len, new_tokens, batch)
     report = _summarise(config, prompt_len, new_tokens, parties, public_weights, results, plain)
     report["wall_s"] = time.perf_counter() - started
     _print(report)
@@ -170,32 +214,45 @@ def _summarise(config, prompt_len, new_tokens, parties, public, results, plain) 
 
     prefill = max(dict(r["timings"]).get("prefill", 0.0) for r in results)
     decode = [max(r["timings"][k][1] for r in results) for k in range(1, len(results[0]["timings"]))]
+    # A full decode step: logits, argmax, and the blocks for the next position (the last step has no blocks).
+    full_steps = [n for phase, n in results[0]["step_rounds"][1:-1] if phase == "decode"]
     phases = sorted({k for r in results for k in r["by_phase"]})
     table = {k: {"rounds": results[0]["by_phase"].get(k, {}).get("rounds", 0),
                  "bytes_per_party": [r["by_phase"].get(k, {}).get("bytes", 0) for r in results]} for k in phases}
+    ops = sorted({k for r in results for k in r["by_op"]})
+    steps = max(1, new_tokens - 1)
+    per_token_ops = {k[len("decode/"):]: {"rounds": results[0]["by_op"][k]["rounds"] / steps,
+                                          "bytes_all_parties": sum(r["by_op"].get(k, {}).get("bytes", 0)
+                                                                   for r in results) / steps}
+                     for k in ops if k.startswith("decode/")}
     total = sum(sum(v["bytes_per_party"]) for v in table.values())
     prefill_bytes = sum(sum(v["bytes_per_party"]) for k, v in table.items() if k.startswith("prefill"))
     machine = machine_facts()
     machine["parties"] = "3 processes, zenoh mTLS on 127.0.0.1" if parties == "processes" else "3 threads in process"
     return {
         "machine": machine,
-        "config": {"name": config, **CONFIGS[config]},
+        "config": {"name": config, **_shape(config)},
         "prompt_tokens": prompt_len,
+        "batch": len(results[0]["tokens"]),
         "new_tokens": new_tokens,
         "weights": "public" if public else "secret-shared",
         "secure": {
             "prefill_s": prefill,
             "per_token_s_median": statistics.median(decode) if decode else None,
             "per_token_s_all": decode,
+            "prefill_rounds": results[0]["step_rounds"][0][1],
+            "rounds_per_token": statistics.median(full_steps) if full_steps else None,
+            "per_token_by_op": per_token_ops,
             "total_bytes_all_parties": total,
             "prefill_bytes_all_parties": prefill_bytes,
             "rounds_total": sum(v["rounds"] for v in table.values()),
             "by_phase": table,
             "peak_rss_mb_per_party": [r["peak_rss_mb"] for r in results],
-            "tokens": results[0]["tokens"][0],
+            "tokens": results[0]["tokens"],
         },
         "plaintext_transformers": plain,
-        "tokens_match_plaintext": results[0]["tokens"][0] == plain["tokens"][: len(results[0]["tokens"][0])],
+        "tokens_match_plaintext": all(row == plain["tokens"][k][: len(row)]
+                                      for k, row in enumerate(results[0]["tokens"])),
     }
 
 
@@ -205,17 +262,21 @@ def _print(report: dict) -> None:
     print(f"machine: {m['cpu']}, {m['cores']} cores, torch {m['torch']}, python {m['python']}; {m['parties']}")
     print(f"model '{c['name']}': {c['n_layer']} layers, {c['n_embd']} wide, {c['n_head']} heads, vocabulary "
           f"{c['vocab_size']}, {c['n_positions']} positions; {report['weights']} weights; prompt "
-          f"{report['prompt_tokens']} tokens, {report['new_tokens']} new tokens")
+          f"{report['prompt_tokens']} tokens x {report['batch']}, {report['new_tokens']} new tokens")
     per_token = s["per_token_s_median"]
-    print(f"secure: prefill {s['prefill_s']:.3f} s, per generated token {per_token:.3f} s (median), "
+    print(f"secure: prefill {s['prefill_s']:.3f} s ({s['prefill_rounds']} rounds), per generated token "
+          f"{per_token:.3f} s (median, {s['rounds_per_token']} rounds), "
           f"{s['rounds_total']} rounds, {s['total_bytes_all_parties'] / 1e6:.1f} MB over all parties "
           f"({s['prefill_bytes_all_parties'] / 1e6:.1f} MB in prefill), peak RSS per party "
           f"{', '.join(f'{v:.0f}' for v in s['peak_rss_mb_per_party'])} MB")
-    print(f"plaintext transformers (1 thread): prefill {p['prefill_s'] * 1e3:.1f} ms, per token "
-          f"{p['per_token_s'] * 1e3:.2f} ms; same tokens: {report['tokens_match_plaintext']}")
+    print(f"plaintext transformers ({p['functions']} functions, 1 thread): prefill {p['prefill_s'] * 1e3:.1f} ms, "
+          f"per token {p['per_token_s'] * 1e3:.2f} ms; same tokens: {report['tokens_match_plaintext']}")
     print(f"{'phase':24s} {'rounds':>7s} {'MB party 0':>11s} {'MB party 1':>11s} {'MB party 2':>11s}")
     for k, v in s["by_phase"].items():
         b = v["bytes_per_party"]
         print(f"{k:24s} {v['rounds']:7d} {b[0] / 1e6:11.2f} {b[1] / 1e6:11.2f} {b[2] / 1e6:11.2f}")
+    print(f"{'per full decode step':28s} {'rounds':>7s} {'kB all parties':>15s}")
+    for k, v in s["per_token_by_op"].items():
+        print(f"{k:28s} {v['rounds']:7.1f} {v['bytes_all_parties'] / 1e3:15.1f}")
 
 

@@ -82,6 +82,8 @@ class SecureGPT2:
     gelu: str = approx.DEFAULT_GELU
     timings: list[tuple[str, float]] = field(default_factory=list, repr=False)
     """(phase, seconds) of the last generate(): "prefill" (prompt to first logits) and one "decode" per token."""
+    step_rounds: list[tuple[str, int]] = field(default_factory=list, repr=False)
+    """(phase, rounds) of the last generate(), one entry per entry of `timings`."""
     _wte_t: Weight | None = field(default=None, repr=False)
 
     def w(self, name: str) -> Weight:
@@ -194,17 +196,18 @@ class SecureGPT2:
                                 f"{self.shape.n_positions} positions")
         positions, mask = prompt_layout(lengths, total)
         cache = KVCache.empty(self.shape.n_layer)
-        self.timings = []
-        started = time.perf_counter()
+        self.timings, self.step_rounds = [], []
+        started, rounds = time.perf_counter(), self.party.meter.total.rounds
         with self.party.label("prefill"):
             hidden = self.blocks(self.embed(prompt, positions), mask, cache)[:, -1:, :]
         self.timings.append(("prefill", time.perf_counter() - started))
+        self.step_rounds.append(("prefill", self.party.meter.total.rounds - rounds))
         keep = mask[:, 0, -1, :]  # (B, T): which key positions are real tokens
         ids: list[AShare] = []
         vocab_index = torch.arange(vocab, dtype=RING_DTYPE)
         finished = None
         for step in range(max_new_tokens):
-            started = time.perf_counter()
+            started, rounds = time.perf_counter(), self.party.meter.total.rounds
             with self.party.label("decode"):
                 logits = self.lm_head(hidden)
                 with self.party.label("argmax"):
@@ -223,6 +226,7 @@ class SecureGPT2:
                     keep = torch.cat([keep, torch.ones(bsz, 1, dtype=torch.bool)], dim=1)
                     hidden = self.blocks(self.embed(onehot, pos), keep[:, None, None, :], cache)
             self.timings.append(("decode", time.perf_counter() - started))
+            self.step_rounds.append(("decode", self.party.meter.total.rounds - rounds))
             if stop:
                 break
         return cat(ids, dim=1)
