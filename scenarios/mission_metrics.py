@@ -261,12 +261,15 @@ def formation_metrics(records_by_uav: dict[int, list[dict]], samples: list[dict]
 
 def obstacle_metrics(scenario, samples: list[dict], collisions: list[dict]) -> dict:
     """Encounters with buildings and moving obstacles, and how many ended without a contact."""
+    # Identified by their MuJoCo geom names (scenarios/mjcf.py), which is what a collision event names.
     boxes = []
     for k, b in enumerate(scenario.buildings):
         lo = np.array([b.x - b.size_x / 2, b.y - b.size_y / 2, -b.height])
         hi = np.array([b.x + b.size_x / 2, b.y + b.size_y / 2, 0.0])
-        boxes.append((b.name or f"building{k}", lo, hi))
-    movers = [o.name for o in scenario.dynamic_obstacles]
+        boxes.append((f"building{k}", lo, hi))
+    movers = [f"obstacle{k}" for k in range(len(scenario.dynamic_obstacles))]
+    names = {f"building{k}": b.name or f"building{k}" for k, b in enumerate(scenario.buildings)}
+    names |= {f"obstacle{k}": o.name for k, o in enumerate(scenario.dynamic_obstacles)}
     active: dict[tuple[int, str], float] = {}
     encounters: list[dict] = []
     for s in samples:
@@ -286,13 +289,13 @@ def obstacle_metrics(scenario, samples: list[dict], collisions: list[dict]) -> d
     encounters += [{"uav": u, "obstacle": name, "t0": t0, "t1": end_t} for (u, name), t0 in active.items()]
 
     def hit(e: dict) -> bool:
-        return any(c["uav"] == e["uav"] and e["t0"] - 1.0 <= c["t"] <= e["t1"] + 1.0
-                   and c["other"] not in ("ground",) and not c["other"].startswith("uav") for c in collisions)
+        return any(c["uav"] == e["uav"] and c["other"] == e["obstacle"] and e["t0"] - 1.0 <= c["t"] <= e["t1"] + 1.0
+                   for c in collisions)
 
     avoided = sum(1 for e in encounters if not hit(e))
     return {"encounter_radius_m": ENCOUNTER_RADIUS_M, "encounters": len(encounters), "avoided": avoided,
             "success_rate": None if not encounters else round(avoided / len(encounters), 4),
-            "by_obstacle": dict(sorted(_count(e["obstacle"] for e in encounters).items()))}
+            "by_obstacle": dict(sorted(_count(names[e["obstacle"]] for e in encounters).items()))}
 
 
 def _count(items) -> dict[str, int]:

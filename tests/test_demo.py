@@ -1,0 +1,201 @@
+"""`privswarm demo`: a short secure mission through the real processes, its report, and a party killed mid-run.
+
+The demo is started as the user starts it (the installed `privswarm` console script), so these tests
+exercise the three party daemons over mutual TLS, swarm-sim with MAVLink 2 signing, the uav-node
+processes with the secure source and the shipped command model, and the report written from what
+those processes logged.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from scenarios.mission_metrics import (
+    _jsonl,
+    formation_metrics,
+    nfz_metrics,
+    obstacle_metrics,
+    trajectory_metrics,
+)
+from scenarios.scenario import load_scenario
+from tests.daemon_harness import script
+
+DEMO_TIMEOUT_S = 900
+
+
+def _env() -> dict[str, str]:
+    return dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # a zombie still answers kill(0); it is not running
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split(") ", 1)[1][0] != "Z"
+    except (OSError, IndexError):
+        return False
+
+
+def test_short_secure_mission_writes_a_consistent_report(tmp_path):
+    report = tmp_path / "report"
+    proc = subprocess.run([script("privswarm"), "demo", "--scenario", "urban-2", "--max-cycles", "2",
+                           "--report", str(report), "--no-progress"], capture_output=True, text=True, env=_env(),
+                          timeout=DEMO_TIMEOUT_S, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert f"report: {report / 'report.md'}" in proc.stdout
+    for name in ("metrics.json", "cycles.json", "report.md", "trajectories_3d.png", "formation_spacing.png",
+                 "latency_breakdown.png", "communication.png"):
+        assert (report / name).stat().st_size > 100, name
+    metrics = json.loads((report / "metrics.json").read_text())
+    (m,) = metrics["missions"]
+    rows = json.loads((report / "cycles.json").read_text())["0"]
+    run_dir = Path(m["run"]["run_dir"])
+
+    # Every process exited and none is left behind.
+    procs = m["run"]["processes"]
+    assert set(procs) == {"operator-station-0", "operator-station-1", "compute-server", "swarm-sim", "uav-0",
+                          "uav-1"}
+    assert not [n for n, p in procs.items() if _alive(p["pid"])]
+    assert all(p["cpu_s"] > 0 and p["peak_rss_mb"] > 10 for p in procs.values()), procs
+
+    # Two cycles per node, each through the secure path, each joined with the parties' batch records.
+    assert m["cycles"] == len(rows) == 4
+    assert m["every_cycle_parsed_or_refused_with_reason"]
+    for row in rows:
+        assert row["parsed"] or (row["decision"] == "refused" and row["refusal_reason"]), row
+        assert row["batch_size"] >= 1 and row["rounds"] > 100, row
+        assert set(row["mpc_bytes"]) == {"0", "1", "2"}
+        assert row["decision_ms"] == pytest.approx(sum(row["latency_ms"].values()), abs=0.01)
+        assert row["latency_ms"]["mpc_decode"] > 0 and row["latency_ms"]["mpc_prefill"] > 0
+        assert len(row["upload_bytes"]) == 3 and min(row["upload_bytes"]) > 0
+    # Per-phase bytes add up to the totals: rows -> mission totals, and each batch's phases -> its total.
+    for p in range(3):
+        total = sum(row["mpc_bytes"][str(p)]["total"] for row in rows)
+        assert m["communication_bytes"][f"party{p}"]["total"] == pytest.approx(total, abs=len(rows))
+        phases = sum(m["communication_bytes"][f"party{p}"][k] for k in ("setup", "prefill", "decode"))
+        assert phases == pytest.approx(total, rel=1e-6)
+        assert sum(row["upload_bytes"][p] for row in rows) == m["communication_bytes"][f"uav->party{p}"]["upload"]
+    pair_total = sum(m["communication_by_pair_bytes"].values())
+    party_total = sum(m["communication_bytes"][f"party{p}"]["total"] for p in range(3))
+    assert pair_total == pytest.approx(party_total, abs=10)
+
+    # The secure path gave the plaintext model's commands (the MPC-aware functions are exact here).
+    pc = m["plaintext_check"]
+    assert pc["cycles"] == 4 and pc["agreement"] == 1.0
+
+    # Ground truth from the simulator: collisions in the metrics are the trace's.
+    trace = _jsonl(run_dir / "trace.jsonl")
+    assert m["collisions"]["count"] == sum(1 for x in trace if x["type"] == "collision")
+    assert trace[0]["type"] == "header" and trace[-1]["type"] == "end"
+
+    # Texts stay in the UAV's own log: neither the captions nor the commands reach the report.
+    records = [r for u in range(2) for r in _jsonl(run_dir / "uav-logs" / f"uav-{u}.jsonl") if "caption" in r]
+    assert len(records) == 4
+    published = (report / "metrics.json").read_text() + (report / "cycles.json").read_text() + (
+        report / "report.md").read_text()
+    for r in records:
+        assert r["caption"] not in published and r["command"] not in published
+    text = (report / "report.md").read_text()
+    assert "Table II" in text and "Table III" in text and "| 2 |" in text
+
+
+def test_killing_a_party_ends_the_demo_with_a_clear_message_and_no_orphans(tmp_path):
+    report = tmp_path / "report"
+    demo = subprocess.Popen([script("privswarm"), "demo", "--scenario", "urban-2", "--max-cycles", "50",
+                             "--report", str(report), "--no-progress", "--no-plaintext-check"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=_env(), cwd=tmp_path)
+    try:
+        pid_file = report / "mission" / "processes.json"
+        deadline = time.monotonic() + 180
+        while True:  # wait until both nodes run and one has asked the parties for a command
+            assert demo.poll() is None, demo.stdout.read()
+            assert time.monotonic() < deadline, "the demo did not start its nodes in time"
+            table = json.loads(pid_file.read_text()) if pid_file.exists() else {}
+            log = report / "mission" / "logs" / "compute-server.log"
+            if "uav-1" in table and log.exists() and "event=request" in log.read_text():
+                break
+            time.sleep(0.5)
+        os.kill(table["compute-server"]["pid"], signal.SIGKILL)
+        out, _ = demo.communicate(timeout=120)
+    finally:
+        if demo.poll() is None:
+            demo.kill()
+            demo.wait()
+    assert demo.returncode == 1, out
+    assert "compute-server died (killed by SIGKILL); stopping the demo" in out, out
+    deadline = time.monotonic() + 10
+    while [n for n, e in table.items() if _alive(e["pid"])] and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not [n for n, e in table.items() if _alive(e["pid"])], "orphaned processes"
+    run = json.loads((report / "mission" / "run.json").read_text())
+    assert run["ended"] == "failed" and run["processes"]["compute-server"]["exit"] == "killed by SIGKILL"
+    assert (report / "report.md").exists()  # what was flown before the failure is still reported
+
+
+# ---------------------------------------------------------------- metric definitions on hand-made traces
+
+
+def _sample(t, pos, landed=None, nfz=None, obstacles=()):
+    n = len(pos)
+    return {"type": "sample", "t": t, "pos": pos, "landed": landed or [False] * n, "nfz": nfz or [[] for _ in pos],
+            "obstacles": list(obstacles)}
+
+
+def test_trajectory_error_is_the_distance_to_the_approved_polyline_until_the_nodes_last_cycle():
+    recs = {0: [
+        {"type": "cycle", "t_vehicle": 0.0, "decision": "approved", "position": [0, 0, -10],
+         "plan_waypoints": [[10, 0, -10]], "timings_ms": {"cycle": 100}},
+        {"type": "cycle", "t_vehicle": 5.0, "decision": "continue", "position": [5, 0, -10],
+         "timings_ms": {"cycle": 100}},
+    ]}
+    samples = [_sample(1.0, [[2, 1, -10]]), _sample(2.0, [[4, -2, -10]]), _sample(9.0, [[4, 40, -10]])]
+    out = trajectory_metrics(recs, samples)
+    assert out["error_m"]["n"] == 2  # the sample after the last cycle (+ its duration) is not judged
+    assert out["error_m"]["mean"] == pytest.approx(1.5)
+    assert out["error_m"]["max"] == pytest.approx(2.0)
+
+
+def test_formation_spacing_and_separation_count_only_formation_phases():
+    recs = {u: [{"type": "cycle", "t_vehicle": 0.0, "phase": "transit"},
+                {"type": "cycle", "t_vehicle": 10.0, "phase": "returning"}] for u in range(3)}
+    samples = [_sample(1.0, [[0, 0, -20], [0, 6, -20], [0, 13, -20]]),
+               _sample(11.0, [[0, 0, -20], [0, 2, -20], [0, 30, -20]])]
+    out = formation_metrics(recs, samples, spacing=6.0)
+    assert out["samples"] == 3
+    nn = [6.0, 6.0, 7.0]
+    assert out["spacing_error_mean_abs_m"] == pytest.approx(1 / 3, abs=1e-3)
+    assert out["spacing_std_m"] == pytest.approx(float(np.std(nn)), abs=1e-3)
+    assert out["min_separation_m"] == pytest.approx(2.0)  # separation counts every airborne sample
+
+
+def test_no_fly_zone_incursions_count_entries_not_samples():
+    samples = [_sample(t, [[0, 0, -20]], nfz=[z]) for t, z in
+               [(0.0, []), (0.1, ["NFZ-1"]), (0.2, ["NFZ-1"]), (0.3, []), (0.4, ["NFZ-1"])]]
+    out = nfz_metrics(samples)
+    assert out["incursions"] == 2
+    assert out["seconds_inside"] == pytest.approx(0.3)
+
+
+def test_obstacle_encounters_and_avoidance():
+    sc = load_scenario("urban-2")
+    k, b = max(enumerate(sc.buildings), key=lambda kb: kb[1].height)
+    near = [b.x, b.y, -(b.height + 4.0)]  # 4 m above the tallest roof: within the radius of that building only
+    far = [b.x, b.y, -(b.height + 40.0)]
+    movers = [[0, 0, 0]] * len(sc.dynamic_obstacles)
+    samples = [_sample(t, [p], obstacles=movers) for t, p in [(0, far), (1, near), (2, near), (3, far), (4, near)]]
+    name = b.name or f"building{k}"
+    clean = obstacle_metrics(sc, samples, [])
+    assert clean["encounters"] == 2 and clean["avoided"] == 2 and clean["by_obstacle"] == {name: 2}
+    hit = obstacle_metrics(sc, samples, [{"t": 1.5, "uav": 0, "other": f"building{k}", "speed": 2.0}])  # geom name
+    assert hit["avoided"] == 1 and hit["success_rate"] == 0.5
