@@ -8,6 +8,8 @@ faster than linearly with thrust, the way a manoeuvring or heavily loaded quadro
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 from scenarios.mjcf import X2_ROTOR_ELLIPSOID
@@ -29,9 +31,16 @@ def rotor_power_w(thrusts: np.ndarray) -> np.ndarray:
 
 
 class Batteries:
-    def __init__(self, n: int, capacity_wh: float = CAPACITY_WH) -> None:
+    def __init__(self, n: int, capacity_wh: float = CAPACITY_WH, initial_pct: Sequence[float] | None = None) -> None:
+        """`initial_pct`: each pack's state of charge at start, % (default: all full)."""
         self.capacity_j = capacity_wh * 3600.0
-        self.energy_j = np.full(n, self.capacity_j)
+        if initial_pct is None:
+            self.energy_j = np.full(n, self.capacity_j)
+        else:
+            pct = np.asarray(initial_pct, dtype=float)
+            if pct.shape != (n,) or np.any(pct < 0) or np.any(pct > 100):
+                raise ValueError(f"initial_pct needs {n} values in [0, 100]")
+            self.energy_j = self.capacity_j * pct / 100.0
         self.power_w = np.zeros(n)
 
     def drain(self, thrusts: np.ndarray, armed: np.ndarray, dt: float) -> None:

@@ -13,6 +13,8 @@ heights and altitude bands are positive metres (an altitude of 25 m is z = -25).
 from __future__ import annotations
 
 import json
+import math
+from collections.abc import Sequence
 from enum import Enum
 from importlib import resources
 from pathlib import Path
@@ -29,6 +31,10 @@ MAX_SWARM_SIZE = 64  # well past the 16-drone benchmark; the MJCF world stays sm
 MAX_BUILDING_HEIGHT_M = 300.0
 NFZ_NAME_PATTERN = r"^NFZ-[1-9][0-9]?$"  # NFZ-1 .. NFZ-99, the names uav_node.commands.Reroute accepts
 MIN_HOME_SPACING_M = 1.0  # an X2 airframe is 0.62 m across its rotor tips (Menagerie's x2.xml): keep pads apart
+# A moving obstacle that comes this low must keep its footprint this far from every home pad: the X2's half-span
+# (0.31 m) plus ~1 m of position error, so nothing drives over a UAV on its pad (taking off or landing).
+PAD_LOW_M = 3.0  # "this low": below a UAV's height a few seconds into its climb from the pad
+PAD_CLEARANCE_M = 1.5
 PARTIES = (0, 1, 2)  # MPC parties: 0 and 1 the operator stations, 2 the compute server
 DATA_DIR = "data"  # scenarios/data/, shipped as package data (pyproject [tool.setuptools.package-data])
 
@@ -198,11 +204,15 @@ class SwarmSpec(_Model):
     size: Annotated[int, Field(ge=1, le=MAX_SWARM_SIZE)]
     homes: list[Point2]  # take-off pads, on the ground
     home_yaw_deg: float = 0.0  # initial heading of every UAV, degrees clockwise from north
+    battery_pct: list[Percent] | None = None  # each UAV's state of charge at start (default: all full)
 
     @model_validator(mode="after")
     def _one_home_each(self) -> SwarmSpec:
         if len(self.homes) != self.size:
             raise ValueError(f"swarm of size {self.size} needs {self.size} homes, got {len(self.homes)}")
+        if self.battery_pct is not None and len(self.battery_pct) != self.size:
+            raise ValueError(f"swarm of size {self.size} needs {self.size} battery_pct values, "
+                             f"got {len(self.battery_pct)}")
         return self
 
 
@@ -241,6 +251,12 @@ class Event(_Model):
         return self
 
 
+class FormationChange(FormationSpec):
+    """The swarm re-forms into this formation once every member has completed waypoint `after_waypoint`."""
+
+    after_waypoint: Annotated[int, Field(ge=0)]
+
+
 class MissionSpec(_Model):
     altitude: Annotated[float, Field(gt=0.0, le=MAX_ALTITUDE_M)] = 25.0  # cruise altitude, m
     cruise_speed: Speed = 5.0  # m/s
@@ -248,7 +264,23 @@ class MissionSpec(_Model):
     waypoints: list[Point3] = []
     survey_area: Box2 | None = None
     formation: FormationSpec | None = None
+    # A formation change is a mission step, not a timed event: the swarm moves on from a step together
+    # (uav_node.mission), so every member must re-form at the same point of the mission.
+    formation_changes: list[FormationChange] = []
     events: list[Event] = []
+
+    @model_validator(mode="after")
+    def _changes_ok(self) -> MissionSpec:
+        if self.formation_changes and self.formation is None:
+            raise ValueError("formation_changes need a mission formation to change from")
+        after = [f.after_waypoint for f in self.formation_changes]
+        for k, a in enumerate(after):
+            if a >= len(self.waypoints) - 1:
+                raise ValueError(f"formation_changes[{k}]: after_waypoint {a} must be before the last waypoint "
+                                 f"(index {len(self.waypoints) - 1})")
+        if len(set(after)) != len(after):
+            raise ValueError("formation_changes: one change per waypoint at most")
+        return self
 
 
 class Scenario(_Model):
@@ -287,6 +319,16 @@ class Scenario(_Model):
         obstacle_names = [o.name for o in self.dynamic_obstacles]
         if len(set(obstacle_names)) != len(obstacle_names):
             raise ValueError("dynamic_obstacles: names must be unique")
+        for k, o in enumerate(self.dynamic_obstacles):
+            length, width, height = o.box_size
+            if min(-p[2] for p in o.path) - height / 2 > PAD_LOW_M:
+                continue
+            pts = list(o.path) + ([o.path[0]] if o.loop else [])
+            for j, (hx, hy) in enumerate(self.swarm.homes):
+                d = min(_segment_distance((hx, hy), a[:2], b[:2]) for a, b in zip(pts, pts[1:], strict=False))
+                if d < max(length, width) / 2 + PAD_CLEARANCE_M:
+                    raise ValueError(f"dynamic_obstacles[{k}] ({o.name}) passes {d:.1f} m from swarm.homes[{j}]: "
+                                     f"it would run over the UAV on its pad")
         for k in self.links.uavs:
             if not 0 <= k < self.swarm.size:
                 raise ValueError(f"links.uavs: no UAV {k} in a swarm of {self.swarm.size}")
@@ -295,6 +337,13 @@ class Scenario(_Model):
     def no_fly_zones_at(self, point: Point3) -> list[str]:
         """Names of the no-fly zones containing a NED point."""
         return [z.name for z in self.no_fly_zones if z.contains(point)]
+
+
+def _segment_distance(p: Point2, a: Sequence[float], b: Sequence[float]) -> float:
+    ax, ay, bx, by = float(a[0]), float(a[1]), float(b[0]), float(b[1])
+    dx, dy = bx - ax, by - ay
+    t = 0.0 if dx == dy == 0 else max(0.0, min(1.0, ((p[0] - ax) * dx + (p[1] - ay) * dy) / (dx * dx + dy * dy)))
+    return math.hypot(p[0] - ax - t * dx, p[1] - ay - t * dy)
 
 
 def _format_errors(exc: ValidationError) -> str:

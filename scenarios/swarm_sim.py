@@ -111,7 +111,7 @@ class SwarmSim:
         self.control_dt = self.substeps * physics_dt
         self.rng = np.random.default_rng(seed)
         self.wind = WindField(self.scenario.wind, self.n, self.rng)
-        self.batteries = Batteries(self.n)
+        self.batteries = Batteries(self.n, initial_pct=self.scenario.swarm.battery_pct)
         self.rangefinders = Rangefinders(self.world)
         self._ray_every = max(1, round(1.0 / (RANGEFINDER_RATE_HZ * self.control_dt)))
         self.obstacles = [PathFollower(o) for o in self.scenario.dynamic_obstacles]

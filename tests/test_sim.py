@@ -359,6 +359,60 @@ def test_bad_scenario_file_names_the_field(tmp_path, text: str, field: str) -> N
     assert field in str(info.value) and "bad.yaml" in str(info.value)
 
 
+def test_per_uav_initial_battery_and_the_part_charged_uav_of_urban_4() -> None:
+    """A scenario may start a UAV on a part-charged pack; it drains from there (urban-4's UAV 1 goes home early)."""
+    data = {"name": "packs", "swarm": {"size": 2, "homes": [[20, 20], [20, 30]], "battery_pct": [100, 35.5]}}
+    sim = SwarmSim(parse_scenario(data))
+    assert [sim.drone(i).state().battery_pct for i in (0, 1)] == pytest.approx([100.0, 35.5])
+    for i in (0, 1):
+        sim.drone(i).arm()
+        sim.drone(i).takeoff(10.0)
+    sim.step(10.0)
+    used = [100.0 - sim.drone(0).state().battery_pct, 35.5 - sim.drone(1).state().battery_pct]
+    assert 0.1 < used[0] == pytest.approx(used[1], rel=0.1)  # the same airframe draws the same power
+    bad = dict(data, swarm=dict(data["swarm"], battery_pct=[100]))
+    with pytest.raises(ScenarioError, match="battery_pct"):
+        parse_scenario(bad)
+    with pytest.raises(ValueError, match="initial_pct"):
+        Batteries(2, initial_pct=[100, 120])
+    sc = load_scenario("urban-4")
+    low = [i for i, p in enumerate(sc.swarm.battery_pct) if p < 100]
+    assert low == [1]  # not the leader (the formation's reference) and above the 30 % take-off reserve
+    assert 30.0 < sc.swarm.battery_pct[1] < 50.0
+
+
+def test_a_ground_vehicle_may_not_drive_over_a_home_pad() -> None:
+    """urban-4's car-2 used to start at (12, 45) and ran over UAV 2's pad at (20, 44) in the first second."""
+    car = {"name": "car", "kind": "ground_vehicle", "path": [[12, 45, -0.75], [75, 45, -0.75]], "speed": 6}
+    data = {"name": "road", "swarm": {"size": 2, "homes": [[20, 38], [20, 44]]}, "dynamic_obstacles": [car]}
+    with pytest.raises(ScenarioError, match=r"car\) passes 1.0 m from swarm.homes\[1\]"):
+        parse_scenario(data)
+    high = dict(car, kind="crossing_aircraft", path=[[12, 45, -40], [75, 45, -40]])  # 40 m up: no matter
+    parse_scenario(dict(data, dynamic_obstacles=[high]))
+    moved = dict(car, path=[[30, 45, -0.75], [75, 45, -0.75]])
+    parse_scenario(dict(data, dynamic_obstacles=[moved]))
+    # In the simulator: nothing touches the urban-4 swarm on its pads (the car hit UAV 2 within a second).
+    sim = SwarmSim("urban-4")
+    sim.step(8.0)
+    assert int(sim.collisions.sum()) == 0
+
+
+def test_formation_changes_are_validated() -> None:
+    base = {"name": "f", "swarm": {"size": 2, "homes": [[20, 20], [20, 30]]},
+            "mission": {"waypoints": [[40, 40, -20], [60, 60, -20], [80, 60, -20]],
+                        "formation": {"shape": "line", "spacing": 5},
+                        "formation_changes": [{"after_waypoint": 0, "shape": "V", "spacing": 6, "heading_deg": 45}]}}
+    assert parse_scenario(base).mission.formation_changes[0].shape.value == "V"
+    for change, msg in [({"after_waypoint": 2, "shape": "V", "spacing": 6}, "before the last waypoint"),
+                        ({"after_waypoint": 0, "shape": "V", "spacing": 0.5}, "spacing")]:
+        bad = {**base, "mission": {**base["mission"], "formation_changes": [change]}}
+        with pytest.raises(ScenarioError, match=msg):
+            parse_scenario(bad)
+    no_formation = {**base, "mission": {k: v for k, v in base["mission"].items() if k != "formation"}}
+    with pytest.raises(ScenarioError, match="need a mission formation"):
+        parse_scenario(no_formation)
+
+
 def test_unknown_scenario_name_lists_the_shipped_ones() -> None:
     with pytest.raises(ScenarioError, match="urban-4"):
         load_scenario("urban-99")

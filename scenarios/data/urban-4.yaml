@@ -1,4 +1,7 @@
 # urban-4: Four UAVs in a wedge, moderate gusty wind, two cars and a crossing aircraft, reduced visibility.
+# The demo mission: take-off, form up, a wedge through the waypoints (a no-fly zone on the direct leg), a
+# movement detection and an operator request to inspect, UAV 1 home early on low battery, a change to a line
+# formation for the last leg, return and landing.
 # Local NED metres from the map's south-west corner (x north, y east, z down: z = -25 is 25 m up);
 # sizes, heights and altitude bands are positive metres.  Schema: scenarios/scenario.py.
 name: urban-4
@@ -13,8 +16,9 @@ buildings:
 - {name: B6, x: 45, y: 88, size_x: 18, size_y: 10, height: 50}
 - {name: B7, x: 85, y: 80, size_x: 12, size_y: 12, height: 22}
 no_fly_zones:
+# NFZ-1 sits on the direct leg from waypoint 0 to waypoint 1: the swarm reroutes around it.
 - name: NFZ-1
-  box: {x: 80, y: 12, size_x: 12, size_y: 12}
+  box: {x: 56, y: 44, size_x: 8, size_y: 8}
   min_altitude: 0
   max_altitude: 120
 - name: NFZ-2
@@ -33,10 +37,11 @@ dynamic_obstacles:
   - [42, 80, -0.75]
   speed: 8.0
   loop: true
+# car-2's road starts east of the home pads (it used to run over the pad of UAV 2 at (20, 44)).
 - name: car-2
   kind: ground_vehicle
   path:
-  - [12, 45, -0.75]
+  - [30, 45, -0.75]
   - [75, 45, -0.75]
   speed: 6.0
   loop: true
@@ -66,6 +71,8 @@ swarm:
   - [20.0, 44.0]
   - [20.0, 47.0]
   home_yaw_deg: 0
+  # UAV 1 starts on a part-charged pack: it reaches the 30 % return reserve mid-mission and goes home alone.
+  battery_pct: [100, 42, 100, 100]
 mission:
   altitude: 25
   cruise_speed: 5
@@ -76,12 +83,16 @@ mission:
   - [90, 60, -25]
   survey_area: {x: 75, y: 50, size_x: 30, size_y: 30}
   formation: {shape: wedge, spacing: 6, heading_deg: 0}
+  # After the survey of waypoint 1 the swarm re-forms into a line abreast along the last leg (heading 45).
+  formation_changes:
+  - {after_waypoint: 1, shape: line, spacing: 6, heading_deg: 45}
   events:
+  # Movement on car-1's road, south-east of waypoint 0.
   - t_s: 30
     kind: detection
     what: movement
-    location: [70, 45]
-  - t_s: 45
+    location: [46, 30]
+  - t_s: 90
     kind: operator_inspect
-    text: check the roof of the tall building
-    location: [45, 88]
+    text: check the loading dock at (80, 58)
+    location: [80, 58]
