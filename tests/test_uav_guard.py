@@ -65,7 +65,6 @@ def _min_dist_to_zone(points: np.ndarray, zone: NoFlyZone) -> float:
     ("Move to position (-5, 20, -30) at 5 m/s", Reason.OUTSIDE_GEOFENCE),
     ("Orbit point (90, 20) at radius 15 m, altitude 25 m", Reason.OUTSIDE_GEOFENCE),  # the circle leaves the fence
     ("Move to position (30, 10.5, -25) at 5 m/s", Reason.TOO_CLOSE_TO_UAV),  # UAV 2 hovers at (30, 10, -25)
-    ("Move to position (50, 10, -25) at 5 m/s", Reason.TOO_CLOSE_TO_UAV),  # the path passes through UAV 2
     ("Move to position (30, 20, -25) at 15 m/s", Reason.TOO_FAST),
     ("Reduce speed to 13 m/s due to low visibility", Reason.TOO_FAST),
     ("Move to position (20, 80, -30) at 5 m/s", Reason.INTO_BUILDING),  # the target is inside the tower
@@ -182,12 +181,17 @@ def test_safe_detour_climb_and_speed():
 
 
 def test_safe_reroute_avoids_the_zone_and_reaches_the_target():
-    plan = approve("Reroute around no-fly zone NFZ-2 to (90, 90, -25)")
+    plan = approve("Reroute around no-fly zone NFZ-2 to (90, 90, -25)", formation=None)
     pts = np.vstack([[10, 10, -25], plan.points()])
     np.testing.assert_allclose(pts[-1], [90, 90, -25])
     assert _min_dist_to_zone(pts, ZONE) >= gd.NFZ_PLAN_MARGIN_M - 1e-6
+    # In formation the target is the formation's reference point: this member ends at its slot around it.
+    plan = approve("Reroute around no-fly zone NFZ-2 to (90, 90, -25)")
+    pts = np.vstack([[10, 10, -25], plan.points()])
+    np.testing.assert_allclose(pts[-1], geo.formation_target((90, 90, -25), V5, 3, 1))
+    assert _min_dist_to_zone(pts, ZONE) >= gd.NFZ_PLAN_MARGIN_M - 1e-6
     # Without the zone in the way it is the straight leg.
-    plan = approve("Reroute around no-fly zone NFZ-2 to (30, 90, -25)", buildings=[], others={})
+    plan = approve("Reroute around no-fly zone NFZ-2 to (30, 90, -25)", buildings=[], others={}, formation=None)
     np.testing.assert_allclose(plan.points(), [[30, 90, -25]])
 
 
@@ -300,3 +304,44 @@ def test_every_canonical_example_is_judged():
         v = gd.evaluate(text, ctx())
         assert v.approved or v.reason is not Reason.UNPARSABLE
     assert math.isfinite(gd.MIN_SEPARATION_M)
+
+
+# ------------------------------------------------------------------------------------- other UAVs in the way
+
+def _min_dist_to_point(points: np.ndarray, q) -> float:
+    dense = geo.sample_polyline(np.asarray(points, dtype=float), 0.05)
+    return float(np.linalg.norm(dense - np.asarray(q, dtype=float), axis=1).min())
+
+
+def test_a_uav_holding_on_the_path_is_flown_around_not_a_deadlock():
+    """Two UAVs that each hold on the other's straight path: each is planned around the other (before, both were
+    refused too_close_to_uav for ever: the urban-4 deadlock of an inspection path through the formation leader)."""
+    a = gd.VehicleState(index=1, position=(10, 10, -25), battery_pct=80)
+    b = gd.VehicleState(index=2, position=(30, 10, -25), battery_pct=80)
+    for me, other, goal in ((a, b, (50, 10, -25)), (b, a, (2, 10, -25))):
+        text = f"Move to position ({c.fmt(goal[0])}, {c.fmt(goal[1])}, {c.fmt(goal[2])}) at 5 m/s"
+        plan = approve(text, vehicle=me, others={other.index: other.position}, formation=None, buildings=[])
+        pts = np.vstack([me.position, plan.points()])
+        np.testing.assert_allclose(pts[-1], goal)
+        assert len(pts) > 2  # not the straight leg
+        assert _min_dist_to_point(pts, other.position) >= gd.MIN_SEPARATION_M
+    # The same leg with nobody in the way is straight; a UAV 10 m below does not deflect it.
+    for others in ({}, {2: (30, 10, -15)}):
+        plan = approve("Move to position (50, 10, -25) at 5 m/s", vehicle=a, others=others, buildings=[])
+        np.testing.assert_allclose(plan.points(), [[50, 10, -25]])
+    # A target on top of another UAV is still refused: the point is taken.
+    assert refusal("Move to position (30, 10.5, -25) at 5 m/s", vehicle=a, others={2: b.position}) \
+        is Reason.TOO_CLOSE_TO_UAV
+
+
+def test_inspect_goes_round_a_zone_and_other_uavs_but_not_into_a_building():
+    me = gd.VehicleState(index=3, position=(30, 50, -25), battery_pct=80)
+    leader = (45, 50, -25)  # right on the straight line to the point, at the leg's level
+    plan = approve("Inspect point (80, 50) from 15 m altitude", vehicle=me, others={0: leader}, buildings=[])
+    pts = np.vstack([me.position, plan.points()])
+    np.testing.assert_allclose(pts[-1], [80, 50, -15])
+    assert _min_dist_to_zone(pts, ZONE) >= gd.NFZ_PLAN_MARGIN_M - 1e-6  # NFZ-2 (40..60)^2 lies between
+    assert _min_dist_to_point(pts, leader) >= gd.MIN_SEPARATION_M
+    assert np.all(pts[:-1, 2] == -25) and pts[-2][:2].tolist() == [80, 50]  # level first, then down to 15 m
+    # The point inside the tower's box at 15 m: refused for the building, whatever the way.
+    assert refusal("Inspect point (20, 80) from 15 m altitude", vehicle=me, others={}) is Reason.INTO_BUILDING

@@ -58,6 +58,7 @@ DEFAULT_RTL_ALTITUDE_M = 30.0  # PX4 RTL_RETURN_ALT, as scenario.MissionSpec.rtl
 NFZ_CHECK_MARGIN_M = 2.5  # horizontal keep-out around a zone: the CEP of a consumer GNSS (u-blox M8/M9)
 NFZ_VERTICAL_MARGIN_M = 2.0  # keep-out above / below a zone's altitude band: barometric altitude error
 NFZ_PLAN_MARGIN_M = 5.0  # reroutes plan this far out, twice the check margin, so they always pass the check
+PEER_PLAN_MARGIN_M = 4.0  # paths around another UAV keep twice MIN_SEPARATION_M, as NFZ_PLAN_MARGIN_M does
 BUILDING_MARGIN_M = 1.0  # around and above a building box: airframe half-span (0.31 m) + position error
 SAMPLE_STEP_M = 0.5  # path sample spacing; the keep-out margins hold to within half of it
 DEPTH_TOL_M = 0.05  # numerical slack on every limit, below the commands' 0.1 m resolution
@@ -310,9 +311,9 @@ _LOW_BATTERY_REFUSED = (c.TakeOff, c.MoveTo, c.SetFormation, c.Orbit, c.Inspect,
 
 
 class _Refused(Exception):  # noqa: N818 (internal control flow, never escapes evaluate)
-    def __init__(self, reason: Reason, detail: str) -> None:
+    def __init__(self, reason: Reason, detail: str, at_end: bool = False) -> None:
         super().__init__(detail)
-        self.reason, self.detail = reason, detail
+        self.reason, self.detail, self.at_end = reason, detail, at_end
 
 
 def evaluate(command: str | c._Command | Exception, ctx: GuardContext) -> Verdict:
@@ -367,8 +368,8 @@ def _plan(cmd: c._Command, ctx: GuardContext) -> Plan:
         return _formation(cmd, ctx, pos)
     if isinstance(cmd, c.Inspect):
         target = np.array([cmd.x, cmd.y, -cmd.altitude_m])
-        path = geo.leg(pos, target)
-        _check(ctx, np.vstack([pos, path]))
+        _check(ctx, target[None, :])  # the point itself first: a refusal names it, not the path
+        path = _leg_clear_of_peers(ctx, pos, target, zones=True)  # the model names the point, the UAV the way
         return Plan(cmd, Action.GOTO, _wps(path, cruise), speed_ms=cruise)
     if isinstance(cmd, c.Orbit):
         return _orbit(cmd, ctx, pos, cruise)
@@ -397,8 +398,7 @@ def _formation_targets(ctx: GuardContext, layout: geo.FormationLayout, reference
 def _move(cmd: c.MoveTo, ctx: GuardContext, pos: np.ndarray) -> Plan:
     point = np.array([cmd.x, cmd.y, cmd.z])
     if not cmd.keep_formation:
-        path = geo.leg(pos, point)
-        _check(ctx, np.vstack([pos, path]))
+        path = _leg_clear_of_peers(ctx, pos, point)
         return Plan(cmd, Action.GOTO, _wps(path, cmd.speed_ms), speed_ms=cmd.speed_ms)
     if ctx.formation is None:
         raise _Refused(Reason.NO_FORMATION, "maintain formation spacing, but no formation is in force")
@@ -420,7 +420,8 @@ def _formation(cmd: c.SetFormation, ctx: GuardContext, pos: np.ndarray) -> Plan:
     layout = geo.FormationLayout.of(cmd)
     targets = _formation_targets(ctx, layout, np.asarray(leader, dtype=float))
     target = targets[me]
-    path = geo.leg(pos, target)
+    _check(ctx, target[None, :], separation=False)  # the slot itself first: a refusal names it, not the path
+    path = _around(ctx, pos, target)  # to the slot around any no-fly zone in the way (the slot is the UAV's geometry)
     speed = ctx.limits.plan_speed_ms
     _check(ctx, np.vstack([pos, path]), slot_targets=targets)
     return Plan(cmd, Action.GOTO, _wps(path, speed), speed_ms=speed)
@@ -463,25 +464,61 @@ def _zones_between(ctx: GuardContext, alt_a: float, alt_b: float) -> list[NoFlyZ
             if z.min_altitude - NFZ_VERTICAL_MARGIN_M < hi and lo < z.max_altitude + NFZ_VERTICAL_MARGIN_M]
 
 
-def _around(ctx: GuardContext, pos: np.ndarray, goal: np.ndarray) -> np.ndarray:
-    """3-D waypoints (leg altitude profile) from pos to goal around every no-fly zone in the way."""
+def _peers_at(ctx: GuardContext, altitude_m: float) -> list[np.ndarray]:
+    """The other UAVs a level leg at `altitude_m` could pass too close to (within PEER_PLAN_MARGIN_M in altitude)."""
+    return [np.asarray(p, dtype=float) for k, p in sorted(ctx.others.items())
+            if k != ctx.vehicle.index and abs(-float(p[2]) - altitude_m) < PEER_PLAN_MARGIN_M]
+
+
+def _around(ctx: GuardContext, pos: np.ndarray, goal: np.ndarray, *, zones: bool = True,
+            peers: bool = False) -> np.ndarray:
+    """3-D waypoints (leg altitude profile) from pos to goal around every no-fly zone in the way (`zones`) and
+    around the other UAVs' positions at the leg's level (`peers`, PEER_PLAN_MARGIN_M out)."""
     high = max(-pos[2], -goal[2])
-    zones = _zones_between(ctx, high, high)
-    pts2 = geo.reroute_waypoints(pos, goal, [_zone_polygon(z) for z in zones], NFZ_PLAN_MARGIN_M,
-                                 bounds=ctx.limits.bounds)
+    polys = [_zone_polygon(z) for z in _zones_between(ctx, high, high)] if zones else []
+    points = [p[:2] for p in _peers_at(ctx, high)] if peers else []
+    pts2 = geo.reroute_waypoints(pos, goal, polys, NFZ_PLAN_MARGIN_M, bounds=ctx.limits.bounds, points=points,
+                                 point_margin=PEER_PLAN_MARGIN_M)
     if pts2 is None:
         raise _Refused(Reason.PATH_CROSSES_NFZ, "no path around the no-fly zones to the target")
     return geo.lift_path(pos, pts2, goal[2])
 
 
+def _leg_clear_of_peers(ctx: GuardContext, pos: np.ndarray, goal: np.ndarray, *, zones: bool = False) -> np.ndarray:
+    """The checked path from pos to goal: the direct leg (around the zones with `zones`); when only another UAV's
+    position is in its way (its end is clear), the level part planned around the UAVs instead, then checked again.
+
+    A UAV holding on another's straight path no longer blocks it (the two would otherwise wait for each other
+    for ever when both hold: each refused for the other's position)."""
+    path = _around(ctx, pos, goal) if zones else geo.leg(pos, goal)
+    try:
+        _check(ctx, np.vstack([pos, path]))
+        return path
+    except _Refused as r:
+        if r.reason is not Reason.TOO_CLOSE_TO_UAV or r.at_end:
+            raise
+    path = _around(ctx, pos, goal, zones=zones, peers=True)
+    _check(ctx, np.vstack([pos, path]))
+    return path
+
+
 def _reroute(cmd: c.Reroute, ctx: GuardContext, pos: np.ndarray) -> Plan:
+    """Around the zone to the target; in formation (a formation in force), to this member's slot around the target,
+    as for a Move ... maintain formation spacing: the target is the formation's reference point (the waypoint)."""
     if not any(z.name == cmd.zone for z in ctx.zones):
         raise _Refused(Reason.UNKNOWN_ZONE, f"{cmd.zone} is not on the map")
     target = np.array([cmd.x, cmd.y, cmd.z])
-    _check(ctx, target[None, :])  # the target itself first: a refusal names it, not the path
-    path = _around(ctx, pos, target)
+    slots = None
+    if ctx.formation is not None and _swarm_size(ctx) > 1:
+        slots = _formation_targets(ctx, ctx.formation, target)
+        target = slots[ctx.vehicle.index]
+    _check(ctx, target[None, :], separation=slots is None)  # the target first: a refusal names it, not the path
     speed = ctx.limits.plan_speed_ms
-    _check(ctx, np.vstack([pos, path]))
+    if slots is None:
+        path = _leg_clear_of_peers(ctx, pos, target, zones=True)
+    else:
+        path = _around(ctx, pos, target)
+        _check(ctx, np.vstack([pos, path]), slot_targets=slots)
     return Plan(cmd, Action.GOTO, _wps(path, speed), speed_ms=speed)
 
 
@@ -490,8 +527,7 @@ def _home(cmd: c.ReturnToHome, ctx: GuardContext, pos: np.ndarray, speed: float)
     home = np.asarray(ctx.vehicle.home, dtype=float)
     z = min(pos[2], -ctx.limits.rtl_altitude_m)
     above_home = np.array([home[0], home[1], z])
-    transit = _around(ctx, pos, above_home)  # climbs first when below the return altitude
-    _check(ctx, np.vstack([pos, transit]))
+    transit = _leg_clear_of_peers(ctx, pos, above_home, zones=True)  # climbs first when below the return altitude
     descent = np.vstack([above_home, home])
     # The final descent onto the own pad: below the floor and beside the neighbours' pads by design.
     _check(ctx, descent, floor=False, end=False, separation=False)
@@ -569,13 +605,14 @@ def _check(ctx: GuardContext, path: np.ndarray, *, extra: np.ndarray | None = No
             level = abs(pts[-1, 2] - pts[0, 2]) <= DEPTH_TOL_M
             allowed = max(0.0, depth[0]) if level and reason in (Reason.ABOVE_CEILING, Reason.BELOW_FLOOR) else 0.0
             if depth[-1] > allowed + DEPTH_TOL_M:
-                raise _Refused(reason, f"target {_fmt(target)} breaks {what} by {depth[-1]:.1f} m")
+                raise _Refused(reason, f"target {_fmt(target)} breaks {what} by {depth[-1]:.1f} m", at_end=True)
         if separation and slot_targets is not None:
             me = slot_targets[ctx.vehicle.index]
             for k in sorted(others):
                 gap = float(np.linalg.norm(me - slot_targets[k])) if k in slot_targets else math.inf
                 if gap < MIN_SEPARATION_M - DEPTH_TOL_M:
-                    raise _Refused(Reason.TOO_CLOSE_TO_UAV, f"slot {_fmt(me)} is {gap:.1f} m from UAV {k}'s slot")
+                    raise _Refused(Reason.TOO_CLOSE_TO_UAV, f"slot {_fmt(me)} is {gap:.1f} m from UAV {k}'s slot",
+                                   at_end=True)
     for _, reason, what, depth in limits:
         worst = int(np.argmax(depth))
         if depth[worst] > max(0.0, depth[0]) + DEPTH_TOL_M:
