@@ -61,6 +61,8 @@ def observation_of(state: MissionState) -> cap.Observation:
         else:
             t = state.waypoint
         a, b = np.array(pos[:2]), np.array([t.x, t.y])
+        if layout is not None and state.phase not in (Phase.RETURNING, Phase.MISSION_COMPLETE):
+            b = geo.formation_target((t.x, t.y, t.z), layout, n, state.uav_id)[:2]  # in formation: to its slot
         mid = (a + b) / 2
         if z.on_path:
             zones.append(NoFlyZone(name=z.name, polygon=_square(*mid, 1.0)))

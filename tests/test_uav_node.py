@@ -30,6 +30,7 @@ from scenarios.expert import expert_command
 from scenarios.mission_state import Phase
 from scenarios.scenario import parse_scenario
 from uav_node import commands as c
+from uav_node import geometry as geo
 from uav_node.captioner import TelemetryCaptioner, observation_state
 from uav_node.mission import Mission, VehicleSnapshot
 from uav_node.node import ConfigError, load_config
@@ -184,6 +185,59 @@ def test_mission_time_limit_and_return_on_command():
     assert _expert(m3, _snap(0.0, (5, 38, 0), landed=True, armed=False, battery=20.0)) == "Land"
     m3.command_started(c.Land(), airborne=False)
     assert m3.ended and "stood down" in m3.end_reason
+
+
+def test_formation_change_is_a_mission_step_the_swarm_takes_together():
+    """urban-2-short with a second waypoint and a change to a V after waypoint 0: the steps, the formation in
+    force, the expert's command in each phase, and the MoveTo of the last leg in the new formation's slots."""
+    d = short_scenario()
+    d["mission"].update(waypoints=[list(WAYPOINT), [30.0, 40.0, -ALT]],
+                        formation_changes=[{"after_waypoint": 0, "shape": "V", "spacing": 4, "heading_deg": 0}])
+    sc = parse_scenario(d)
+    m = Mission(sc, 0, survey_dwell_s=2)
+    assert [s.kind for s in m.steps] == ["formation", "waypoint", "formation", "waypoint"]
+    line, v4 = m.steps[0].formation, m.steps[2].formation
+    assert line.shape is c.Formation.LINE and v4 == geo.FormationLayout(c.Formation.V, 4.0, 0.0)
+    m.update(_snap(0.0, (5, 38, 0), landed=True, armed=False), {})
+    assert m.formation == line and m.waypoint_index == 0
+    m.command_completed(c.TakeOff(altitude_m=ALT))
+    m.command_completed(c.SetFormation(shape="line", spacing_m=5, heading_deg=0))
+    m.update(_snap(1.0, (5, 38, -ALT)), {1: _Peer((5, 43, -ALT), 1)})
+    assert m.phase is Phase.TRANSIT and m.waypoint_index == 0
+    m.command_completed(c.MoveTo(x=15, y=40, z=-ALT, speed_ms=5, keep_formation=True))
+    at_wp = _snap(5.0, (15, 40, -ALT))
+    m.update(at_wp, {1: _Peer((15, 45, -ALT), 2)})
+    assert m.phase is Phase.FORMATION_CHANGE and m.formation == v4 and m.waypoint_index == 1
+    peer = {1: _Peer((15, 45, -ALT), 2, "formation_change")}
+    assert _expert(m, at_wp, peer) == "Form a V formation with 4 m spacing, heading 0 degrees"
+    m.command_completed(c.SetFormation(shape="V", spacing_m=4, heading_deg=0))
+    m.update(_snap(6.0, (15, 40, -ALT)), peer)  # member 1 is 3.5 m off its V slot: not formed yet
+    assert m.phase is Phase.FORMATION_CHANGE and m.reached == 2
+    slot = geo.formation_target((15, 40, -ALT), v4, 2, 1)
+    formed = {1: _Peer(tuple(slot), 3, "transit")}
+    m.update(_snap(7.0, (15, 40, -ALT)), formed)
+    assert m.reached == 3 and m.phase is Phase.TRANSIT and m.next_waypoint() == (30.0, 40.0, -ALT)
+    assert _expert(m, _snap(7.0, (15, 40, -ALT)), formed) == \
+        "Move to position (30, 40, -8) at 5 m/s, maintain formation spacing"
+
+
+def test_a_uav_tasked_beyond_a_zone_inspects_instead_of_taking_turns_with_the_reroute():
+    """urban-4: UAV 3 with the waypoint beyond NFZ-1 reroutes; with a detection pending it inspects (the guard
+    plans the inspection around the zone), not Reroute / Inspect on alternate cycles as its way crosses the zone."""
+    from scenarios.scenario import load_scenario
+
+    sc = load_scenario("urban-4")
+    m = Mission(sc, 3)
+    m.update(_snap(0.0, (20, 47, 0), landed=True, armed=False), {})
+    m.command_completed(c.TakeOff(altitude_m=25))
+    m.command_completed(c.SetFormation(shape="wedge", spacing_m=6, heading_deg=0))
+    m.reached, m.step, m.phase = 2, 2, Phase.TRANSIT  # flying the leg from waypoint 0 to waypoint 1
+    v = _snap(10.0, (40.0, 44.0, -25.0))
+    m.update(v, {})
+    assert m.next_waypoint() == (75.0, 45.0, -25.0)
+    assert _expert(m, v) == "Reroute around no-fly zone NFZ-1 to (75, 45, -25)"
+    m.events[0].status = "pending"  # the detection (46, 30), this UAV's task
+    assert _expert(m, v) == "Inspect point (46, 30) from 15 m altitude"
 
 
 def test_swarm_beacons_are_signed_checked_and_not_replayable(tmp_path):

@@ -36,10 +36,15 @@ Mapping Observation -> MissionState (`TelemetryCaptioner.state`):
   known height).  clear_side: the side whose rays (front_left + left vs front_right + right)
   see farther; a tie goes right (ICAO Annex 2, 3.2.2.2: head-on traffic turns right).
   moving_obstacles: the tracker's count of movers off the path.
-- nfz: the zone the planned path (here to the waypoint; to home at the mission altitude when
-  returning or done), flown with the guard's leg profile, enters first, judged exactly as the
-  guard judges a plain MoveTo (`guard.zone_crossed`), with that target; otherwise the nearest
-  zone within NFZ_NEARBY_M of the path, off the path; otherwise none.
+- nfz: the zone the planned path (here to the waypoint, or to this member's slot around it when
+  the plan flies a formation, as the guard flies a MoveTo ... maintain formation spacing; to home
+  at the mission altitude when returning or done), flown with the guard's leg profile, enters
+  first, judged exactly as the guard judges a MoveTo (`guard.zone_crossed`), with the waypoint
+  (home) as the target; otherwise the nearest zone within NFZ_NEARBY_M of the path, off the
+  path; otherwise none.  With a tasking event pending (and not going home) the UAV's next path
+  is to the event's point, which the guard plans around the zones itself: no zone is on the
+  path then (else the reroute to the waypoint, rule 7, and the inspection, rule 9, would take
+  turns for ever on a UAV whose task lies beyond a zone).
 - event: the first pending tasking event (detection, operator inspect / monitor), else the
   first operator note.
 - visibility_pct, battery_pct, link_pct: copied.  wind_speed_ms / wind_dir_deg: the mean wind's
@@ -249,20 +254,32 @@ def _obstacle(obs: Observation) -> dict | None:
     return out
 
 
+GOING_HOME = (Phase.RETURNING, Phase.MISSION_COMPLETE)  # phases whose planned path goes home, out of formation
+
+
 def planned_target(obs: Observation, phase: Phase, home: dict) -> dict:
     """Where the planned path goes: home at the mission altitude when returning or done, else the waypoint."""
-    if phase in (Phase.RETURNING, Phase.MISSION_COMPLETE):
+    if phase in GOING_HOME:
         return {"x": home["x"], "y": home["y"], "z": _r(-obs.plan.mission_altitude_m)}
     return _point3(obs.plan.waypoint, "the waypoint")
 
 
-def _nfz(obs: Observation, pos: dict, target: dict) -> dict | None:
+def path_goal(obs: Observation, phase: Phase, target: dict) -> np.ndarray:
+    """Where this UAV's planned path ends: the target, or in formation (not going home) its slot around the target."""
+    goal = np.array([target["x"], target["y"], target["z"]])
+    if obs.plan.formation is not None and obs.swarm_size > 1 and phase not in GOING_HOME:
+        goal = geo.formation_target(goal, obs.plan.formation, obs.swarm_size, obs.uav_id)
+    return goal
+
+
+def _nfz(obs: Observation, pos: dict, target: dict, phase: Phase) -> dict | None:
     if not obs.no_fly_zones:
         return None
     start = np.array([pos["x"], pos["y"], pos["z"]])
-    goal = np.array([target["x"], target["y"], target["z"]])
+    goal = path_goal(obs, phase, target)
     path = np.vstack([start, geo.leg(start, goal)])
-    crossed = zone_crossed(obs.no_fly_zones, path)
+    tasked = phase not in GOING_HOME and _event(obs) is not None and _event(obs).kind is not EventKind.OPERATOR_NOTE
+    crossed = None if tasked else zone_crossed(obs.no_fly_zones, path)
     if crossed is not None:
         return {"name": crossed.name, "on_path": True, "target": target}
     pts = geo.sample_polyline(path, 1.0)[:, :2]
@@ -306,7 +323,7 @@ def observation_state(obs: Observation) -> MissionState:
     target = planned_target(obs, phase, home)
     wind, wind_dir = _wind(obs)
     obstacle = _obstacle(obs)
-    nfz = _nfz(obs, pos, target)
+    nfz = _nfz(obs, pos, target, phase)
     data = {
         "uav_id": obs.uav_id, "swarm_size": obs.swarm_size, "position": pos, "home": home, "phase": phase.value,
         "mission_altitude_m": _r(plan.mission_altitude_m), "ceiling_m": _r(plan.ceiling_m),

@@ -6,7 +6,9 @@ module keeps that state for UAV `uav_id` of a scenario and turns telemetry into 
 `Observation` (with its `MissionPlan`) every decision cycle.
 
 Mission steps, from the scenario: a formation step first when the mission flies a formation
-(the swarm forms up after take-off), then one step per mission waypoint.  A waypoint inside the
+(the swarm forms up after take-off), then one step per mission waypoint, and a formation step
+after each waypoint the scenario's `mission.formation_changes` names (the swarm re-forms into the
+new formation there; `Mission.formation` is the formation of the last formation step reached).  A waypoint inside the
 scenario's survey area is a survey point: the UAV holds there for `survey_dwell_s` before the step
 counts as done.  Phases (`scenarios.mission_state.Phase`):
 
@@ -123,6 +125,7 @@ class Step:
     kind: str  # "formation" or "waypoint"
     waypoint: Vec3 | None = None
     survey: bool = False
+    formation: geo.FormationLayout | None = None  # formation steps: the formation to form
 
 
 @dataclass
@@ -187,13 +190,16 @@ class Mission:
         self.altitude_m, self.cruise_speed_ms = ms.altitude, ms.cruise_speed
         hx, hy = scenario.swarm.homes[uav_id]
         self.home: Vec3 = (float(hx), float(hy), 0.0)
-        self.formation = geo.FormationLayout.of(ms.formation) if ms.formation is not None else None
+        first = geo.FormationLayout.of(ms.formation) if ms.formation is not None else None
         area = ms.survey_area
-        steps = [Step("formation")] if self.formation is not None else []
-        for w in ms.waypoints:
+        changes = {f.after_waypoint: geo.FormationLayout.of(f) for f in ms.formation_changes}
+        steps = [Step("formation", formation=first)] if first is not None else []
+        for k, w in enumerate(ms.waypoints):
             inside = (area is not None and abs(w[0] - area.x) <= area.size_x / 2
                       and abs(w[1] - area.y) <= area.size_y / 2)
             steps.append(Step("waypoint", (float(w[0]), float(w[1]), float(w[2])), inside))
+            if k in changes:
+                steps.append(Step("formation", formation=changes[k]))
         self.steps: tuple[Step, ...] = tuple(steps)
         self.events = [MissionEvent(k, e, who) for k, (e, who) in enumerate(assign_events(ms.events, self.n))]
         self.phase = Phase.ON_GROUND
@@ -217,17 +223,25 @@ class Mission:
         return self.steps[self.step] if self.step < len(self.steps) else None
 
     @property
+    def formation(self) -> geo.FormationLayout | None:
+        """The formation in force: the last formation step's at or before the current step (the first one's
+        before take-off; None once going home, or for a mission without a formation)."""
+        upto = self.steps[: min(self.step, len(self.steps) - 1) + 1] if self.steps else ()
+        layouts = [s.formation for s in upto if s.kind == "formation"]
+        return layouts[-1] if layouts else None
+
+    def _next_waypoint_step(self) -> int | None:
+        return next((k for k in range(self.step, len(self.steps)) if self.steps[k].kind == "waypoint"), None)
+
+    @property
     def waypoint_index(self) -> int | None:
         """Index (in scenario.mission.waypoints) of the waypoint the mission flies to next; None once past them."""
-        offset = 1 if self.formation is not None else 0
-        for k in range(self.step, len(self.steps)):
-            if self.steps[k].kind == "waypoint":
-                return k - offset
-        return None
+        k = self._next_waypoint_step()
+        return None if k is None else sum(1 for s in self.steps[:k] if s.kind == "waypoint")
 
     def next_waypoint(self) -> Vec3 | None:
-        k = self.waypoint_index
-        return None if k is None else self.steps[k + (1 if self.formation is not None else 0)].waypoint
+        k = self._next_waypoint_step()
+        return None if k is None else self.steps[k].waypoint
 
     @property
     def going_home(self) -> bool:

@@ -631,7 +631,8 @@ class UavNode:
                 kind = ScKind.GROUND_VEHICLE if hit.kind is ObstacleKind.GROUND_VEHICLE else ScKind.CROSSING_AIRCRAFT
                 sx, sy, _ = DEFAULT_OBSTACLE_SIZE_M[kind]
                 obstacle = ObstacleEstimate.from_range(v.position, vs.track_deg, hit.distance_m, math.hypot(sx, sy) / 2)
-        formation = self.formation_in_force or self.mission.formation
+        # Going home the formation is dissolved (each UAV to its own pad): no slots for a reroute home.
+        formation = None if self.mission.going_home else (self.formation_in_force or self.mission.formation)
         return GuardContext(vs, self.limits, tuple(self.scenario.no_fly_zones), tuple(self.scenario.buildings),
                             {k: tuple(p.position) for k, p in peers.items()}, self.scenario.swarm.size, formation,
                             obstacle)
