@@ -56,9 +56,9 @@ def build_model(config: str):
     (global RNG, hence the lock when three in-process parties build it at once)."""
     from transformers import GPT2Config, GPT2LMHeadModel
 
-    if _is_model_dir(config):
-        return GPT2LMHeadModel.from_pretrained(config, local_files_only=True, attn_implementation="eager").eval()
-    with _BUILD_LOCK:
+    with _BUILD_LOCK:  # also for from_pretrained: its meta-device initialisation is not thread-safe
+        if _is_model_dir(config):
+            return GPT2LMHeadModel.from_pretrained(config, local_files_only=True, attn_implementation="eager").eval()
         torch.manual_seed(SEED)
         cfg = GPT2Config(**CONFIGS[config], activation_function="gelu_new")
         return GPT2LMHeadModel(cfg).eval()
@@ -131,6 +131,7 @@ def _party_program(party: Party, config: str, prompt_len: int, new_tokens: int, 
         "party": party.index,
         "timings": secure.timings,
         "step_rounds": secure.step_rounds,
+        "step_cpu": secure.step_cpu,
         "by_phase": by_phase,
         "by_op": by_op,
         "tokens": revealed.tolist(),
@@ -216,6 +217,8 @@ def _summarise(config, prompt_len, new_tokens, parties, public, results, plain) 
     decode = [max(r["timings"][k][1] for r in results) for k in range(1, len(results[0]["timings"]))]
     # A full decode step: logits, argmax, and the blocks for the next position (the last step has no blocks).
     full_steps = [n for phase, n in results[0]["step_rounds"][1:-1] if phase == "decode"]
+    # CPU seconds of the busiest party: what the protocol costs in compute, apart from waiting and other load.
+    cpu = [max(r["step_cpu"][k][1] for r in results) for k in range(len(results[0]["step_cpu"]))]
     phases = sorted({k for r in results for k in r["by_phase"]})
     table = {k: {"rounds": results[0]["by_phase"].get(k, {}).get("rounds", 0),
                  "bytes_per_party": [r["by_phase"].get(k, {}).get("bytes", 0) for r in results]} for k in phases}
@@ -241,6 +244,8 @@ def _summarise(config, prompt_len, new_tokens, parties, public, results, plain) 
             "per_token_s_median": statistics.median(decode) if decode else None,
             "per_token_s_all": decode,
             "prefill_rounds": results[0]["step_rounds"][0][1],
+            "prefill_cpu_s": cpu[0],
+            "per_token_cpu_s_median": statistics.median(cpu[1:-1]) if len(cpu) > 2 else None,
             "rounds_per_token": statistics.median(full_steps) if full_steps else None,
             "per_token_by_op": per_token_ops,
             "total_bytes_all_parties": total,
@@ -264,8 +269,9 @@ def _print(report: dict) -> None:
           f"{c['vocab_size']}, {c['n_positions']} positions; {report['weights']} weights; prompt "
           f"{report['prompt_tokens']} tokens x {report['batch']}, {report['new_tokens']} new tokens")
     per_token = s["per_token_s_median"]
-    print(f"secure: prefill {s['prefill_s']:.3f} s ({s['prefill_rounds']} rounds), per generated token "
-          f"{per_token:.3f} s (median, {s['rounds_per_token']} rounds), "
+    print(f"secure: prefill {s['prefill_s']:.3f} s ({s['prefill_rounds']} rounds, busiest party's CPU "
+          f"{s['prefill_cpu_s']:.3f} s), per generated token {per_token:.3f} s (median, {s['rounds_per_token']} "
+          f"rounds, CPU {s['per_token_cpu_s_median'] or 0:.3f} s), "
           f"{s['rounds_total']} rounds, {s['total_bytes_all_parties'] / 1e6:.1f} MB over all parties "
           f"({s['prefill_bytes_all_parties'] / 1e6:.1f} MB in prefill), peak RSS per party "
           f"{', '.join(f'{v:.0f}' for v in s['peak_rss_mb_per_party'])} MB")

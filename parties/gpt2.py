@@ -68,6 +68,19 @@ def _linear(x: AShare, w: Weight, b: Weight | None) -> AShare:
     return y + (b if isinstance(b, AShare) else b.to(torch.float64))
 
 
+def _scores(q: AShare, k: AShare, head_dim: int) -> tuple[AShare, float]:
+    """q k^T and the softmax temperature still to apply: for a power-of-two sqrt(head_dim)
+    (GPT-2's 64) the division is folded into the product's truncation, exact to an ulp
+    and 2 rounds fewer than scaling afterwards."""
+    root = math.sqrt(head_dim)
+    mantissa, exponent = math.frexp(root)
+    if mantissa == 0.5 and exponent >= 1:
+        shift = exponent - 1
+        frac = max(q.frac, k.frac)
+        return arith.matmul(q, k.transpose(-1, -2), out_frac=frac - shift).with_frac(frac), 1.0
+    return arith.matmul(q, k.transpose(-1, -2)), root
+
+
 def _layernorm(x: AShare, w: Weight, b: Weight, eps: float) -> AShare:
     gamma = w if isinstance(w, AShare) else w.to(torch.float64)
     beta = b if isinstance(b, AShare) else b.to(torch.float64)
@@ -84,6 +97,8 @@ class SecureGPT2:
     """(phase, seconds) of the last generate(): "prefill" (prompt to first logits) and one "decode" per token."""
     step_rounds: list[tuple[str, int]] = field(default_factory=list, repr=False)
     """(phase, rounds) of the last generate(), one entry per entry of `timings`."""
+    step_cpu: list[tuple[str, float]] = field(default_factory=list, repr=False)
+    """(phase, CPU seconds of this party's thread) of the last generate(), one entry per entry of `timings`."""
     _wte_t: Weight | None = field(default=None, repr=False)
 
     def w(self, name: str) -> Weight:
@@ -128,8 +143,8 @@ class SecureGPT2:
                     k = cat([cache.keys[i], k], dim=2)
                     v = cat([cache.values[i], v], dim=2)
                 cache.keys[i], cache.values[i] = k.contiguous(), v.contiguous()
-            scores = arith.matmul(q, k.transpose(-1, -2))
-            probs = nonlinear.softmax(scores, mask=mask, temperature=math.sqrt(s.head_dim))
+            scores, temperature = _scores(q, k, s.head_dim)
+            probs = nonlinear.softmax(scores, mask=mask, temperature=temperature)
             ctx = arith.matmul(probs, v).permute(0, 2, 1, 3).reshape(bsz, t, d)
             return _linear(ctx, self.w(p + "c_proj.weight"), self.w(p + "c_proj.bias"))
 
@@ -196,18 +211,19 @@ class SecureGPT2:
                                 f"{self.shape.n_positions} positions")
         positions, mask = prompt_layout(lengths, total)
         cache = KVCache.empty(self.shape.n_layer)
-        self.timings, self.step_rounds = [], []
-        started, rounds = time.perf_counter(), self.party.meter.total.rounds
+        self.timings, self.step_rounds, self.step_cpu = [], [], []
+        started, rounds, cpu = time.perf_counter(), self.party.meter.total.rounds, time.thread_time()
         with self.party.label("prefill"):
             hidden = self.blocks(self.embed(prompt, positions), mask, cache)[:, -1:, :]
         self.timings.append(("prefill", time.perf_counter() - started))
         self.step_rounds.append(("prefill", self.party.meter.total.rounds - rounds))
+        self.step_cpu.append(("prefill", time.thread_time() - cpu))
         keep = mask[:, 0, -1, :]  # (B, T): which key positions are real tokens
         ids: list[AShare] = []
         vocab_index = torch.arange(vocab, dtype=RING_DTYPE)
         finished = None
         for step in range(max_new_tokens):
-            started, rounds = time.perf_counter(), self.party.meter.total.rounds
+            started, rounds, cpu = time.perf_counter(), self.party.meter.total.rounds, time.thread_time()
             with self.party.label("decode"):
                 logits = self.lm_head(hidden)
                 with self.party.label("argmax"):
@@ -227,6 +243,7 @@ class SecureGPT2:
                     hidden = self.blocks(self.embed(onehot, pos), keep[:, None, None, :], cache)
             self.timings.append(("decode", time.perf_counter() - started))
             self.step_rounds.append(("decode", self.party.meter.total.rounds - rounds))
+            self.step_cpu.append(("decode", time.thread_time() - cpu))
             if stop:
                 break
         return cat(ids, dim=1)

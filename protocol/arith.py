@@ -32,6 +32,13 @@ _LOW63 = (1 << 63) - 1
 _BIAS = 1 << TRUNC_SAFE_BITS  # makes every |x| < 2^62 non-negative with top bit 0
 
 
+def _pow2(exponent: int | torch.Tensor) -> int | torch.Tensor:
+    """2^e for an int or an int64 tensor of exponents in 0..62."""
+    if isinstance(exponent, torch.Tensor):
+        return torch.ones((), dtype=RING_DTYPE) << exponent
+    return 1 << exponent
+
+
 def _roles(party: Party) -> tuple[int, int, int]:
     """(helper, opener1, opener2) for the next dealer-assisted op; same at all parties."""
     d = party.next_dealer()
@@ -71,11 +78,21 @@ def reshare_2of2(party: Party, roles: tuple[int, int, int], y: torch.Tensor | No
 
 
 def _truncate(
-    party: Party, roles: tuple[int, int, int], own: torch.Tensor, bits: int, frac_out: int, helper_contributes: bool
+    party: Party,
+    roles: tuple[int, int, int],
+    own: torch.Tensor,
+    bits: int | torch.Tensor,
+    frac_out: int,
+    helper_contributes: bool,
 ) -> AShare:
     """Core of truncation: the openers' contributions `own` (and the helper's, if
-    `helper_contributes`) add up to the value v; returns floor(v / 2^bits) (or one more)."""
-    if not 0 < bits < 63:
+    `helper_contributes`) add up to the value v; returns floor(v / 2^bits) (or one more).
+    `bits` may be a tensor of per-element amounts (broadcast against `own`)."""
+    if isinstance(bits, torch.Tensor):
+        if bits.numel() and not (0 < int(bits.min()) and int(bits.max()) < 63):
+            raise ShareError("truncation bits must be in 1..62")
+        bits = bits.to(RING_DTYPE)
+    elif not 0 < bits < 63:
         raise ShareError(f"truncation bits must be in 1..62, got {bits}")
     d, p1, p2 = roles
     i = party.index
@@ -104,7 +121,7 @@ def _truncate(
             c = mine + got[p2] + (got[d] if helper_contributes else 0)
             c_msb = (c < 0).to(RING_DTYPE)
             e = c_msb + (1 - 2 * c_msb) * v1
-            y = ((c & _LOW63) >> bits) - u1 + e * (1 << (63 - bits)) - (1 << (TRUNC_SAFE_BITS - bits))
+            y = ((c & _LOW63) >> bits) - u1 + e * _pow2(63 - bits) - _pow2(TRUNC_SAFE_BITS - bits)
             return reshare_2of2(party, roles, y, shape, frac_out)
         # opener 2: K(p2, d) = prg_next.
         r2, *mask_d2 = (party.prg_next.random(shape) for _ in range(1 + n_masks))
@@ -117,7 +134,7 @@ def _truncate(
         c = mine + got[p1] + (from_d[2] if helper_contributes else 0)
         c_msb = (c < 0).to(RING_DTYPE)
         e = (1 - 2 * c_msb) * from_d[1]
-        y = -from_d[0] + e * (1 << (63 - bits))
+        y = -from_d[0] + e * _pow2(63 - bits)
         return reshare_2of2(party, roles, y, shape, frac_out)
 
 
@@ -128,6 +145,45 @@ def truncate_additive(party: Party, z: torch.Tensor, bits: int, frac_out: int) -
     is floor(v / 2^bits) or one more, as a replicated share.
     """
     return _truncate(party, _roles(party), z, bits, frac_out, helper_contributes=True)
+
+
+def product_additive(x: AShare, y: AShare) -> torch.Tensor:
+    """This party's 3-of-3 additive part of x * y (element-wise, broadcasting), at frac x.frac + y.frac:
+    local, no communication; the three parties' parts sum to the product."""
+    if x.party is not y.party:
+        raise ShareError("shares belong to different parties or sessions")
+    return x.a * (y.a + y.b) + x.b * y.a
+
+
+def truncate_many(party: Party, terms: list[tuple[torch.Tensor, int, int]]) -> list[AShare]:
+    """Several independent truncations in one 2-round protocol.
+
+    Each term is (this party's 3-of-3 additive part z, frac of z, frac wanted); a replicated
+    share x enters as (x.a, x.frac, ...), a product as (product_additive(x, y), ...).  Every
+    term is truncated exactly as truncate_additive would (same bound |v| < 2^62); they
+    share the rounds and the helper.
+    """
+    if not terms:
+        return []
+    for _, frac_in, frac_out in terms:
+        if frac_out >= frac_in:
+            raise ShareError("truncate_many terms must drop at least one fractional bit")
+    flat = torch.cat([z.reshape(-1) for z, _, _ in terms])
+    bits = torch.cat([torch.full((z.numel(),), fi - fo, dtype=RING_DTYPE) for z, fi, fo in terms])
+    out = _truncate(party, _roles(party), flat, bits, 0, helper_contributes=True)
+    shares, start = [], 0
+    for z, _, frac_out in terms:
+        end = start + z.numel()
+        shares.append(AShare(party, out.a[start:end].reshape(z.shape), out.b[start:end].reshape(z.shape), frac_out))
+        start = end
+    return shares
+
+
+def mul_many(pairs: list[tuple[AShare, AShare, int]]) -> list[AShare]:
+    """Independent products (x, y, out_frac), each truncated to its out_frac, in one 2-round protocol."""
+    if not pairs:
+        return []
+    return truncate_many(pairs[0][0].party, [(product_additive(x, y), x.frac + y.frac, f) for x, y, f in pairs])
 
 
 def truncate(x: AShare, bits: int) -> AShare:

@@ -7,14 +7,16 @@ the values.  Constants and their provenance live in `protocol.approx`.
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from protocol import approx
-from protocol.arith import mul, mul_public, truncate
-from protocol.boolean import a2b_low_bits, and_, b2a, bit_mul, bits_to_plane, msb, plane_to_bits
+from protocol.arith import mul, mul_many, mul_public, product_additive, truncate, truncate_many
+from protocol.boolean import b2a, bit_mul, msb
 from protocol.compare import maximum
 from protocol.ring import FRAC_BITS, RING_DTYPE, encode
-from protocol.shares import AShare, BShare, cat, stack
+from protocol.shares import AShare, cat, stack
 
 GELU_COEF_FRAC = 30
 """Fractional bits of the GELU polynomial coefficients: the x^8 coefficient's rounding
@@ -22,10 +24,19 @@ GELU_COEF_FRAC = 30
 bits and truncated once, so |x| < 2^(62 - 48) = 2^14 keeps the result exact."""
 
 
-VARIANCE_CONST_FRAC = 22
-"""Fractional bits of 1/n for the variance: relative rounding 1e-4 at n = 768; the sum of
-squares (18 bits) times it stays below 2^62 while sum((x - mean)^2) < 2^22."""
+RSQRT_SCALE_FRAC = 32
+"""Fractional bits of the rsqrt scale 2^(-(k - F + 1) / 2) (the normalisation's power of two):
+its rounding (2^-33 relative at the smallest scale, 2^-11) stays far below the 20-bit mantissa's."""
 
+SOFTMAX_NUMERATOR_FRAC = 30
+"""Fractional bits of e * s in softmax (exp values in [0, 1] times the reciprocal's power-of-two
+scale <= 1): 12 bits more than the output, so multiplying by the 20-bit mantissa last keeps the
+probabilities exact to an ulp; e * s * y < 2 stays far below 2^62 at 30 + 20 bits."""
+
+LAYERNORM_SCALED_FRAC = FRAC_BITS + 8
+"""Fractional bits of (x - mean) * gamma * s in LayerNorm before the last multiplication by the
+20-bit rsqrt mantissa: 8 bits of headroom over the output's; |(x - mean) * gamma * s| <=
+1.42 sqrt(n) |gamma| < 2^12 for |gamma| < 64 and n <= 1024 keeps every product below 2^62."""
 
 def _ring_coefs(coefs, frac: int) -> list[int]:
     return [int(encode(c, frac)) for c in coefs]
@@ -67,26 +78,21 @@ def exp(x: AShare) -> AShare:
 
 # -- normalisation, reciprocal, rsqrt ------------------------------------------------
 def _msb_onehot(x: AShare, nbits: int) -> AShare:
-    """One-hot (frac 0, shape (nbits, *x.shape)) of the highest set bit of positive x."""
+    """One-hot (frac 0, shape (nbits, *x.shape)) of the highest set bit of positive x (ring value < 2^nbits).
+
+    A thermometer code h_k = [x >= 2^k] (ring values) for k < nbits from one batched MSB of the
+    nbits differences x - 2^k (8 rounds; x < 2^62), one B2A (2 rounds), then onehot_k = h_k - h_(k+1),
+    local: 10 rounds instead of a bit decomposition followed by a prefix OR (16).
+    """
     party = x.party
     with party.label("normalize"):
-        bits = a2b_low_bits(x, nbits)  # (nbits, *shape) 0/1
-        n = x.numel()
-        h = BShare(party, bits_to_plane(bits.a.reshape(nbits, n)), bits_to_plane(bits.b.reshape(nbits, n)))
-        dist = 1
-        while dist < nbits:  # suffix OR: h_k = OR_{j >= k} bit_j
-            upper, lower = h[dist:], h[:-dist]
-            both = and_(upper, lower)
-            h = cat([lower ^ upper ^ both, h[nbits - dist:]])
-            dist *= 2
-        zero = BShare(party, torch.zeros_like(h.a[:1]), torch.zeros_like(h.b[:1]))
-        onehot_planes = h ^ cat([h[1:], zero])
-        onehot = BShare(
-            party,
-            plane_to_bits(onehot_planes.a, n).reshape(nbits, *x.shape),
-            plane_to_bits(onehot_planes.b, n).reshape(nbits, *x.shape),
-        )
-        return b2a(onehot)
+        powers = (torch.ones((), dtype=RING_DTYPE) << torch.arange(nbits, dtype=RING_DTYPE))
+        powers = powers.reshape(nbits, *([1] * x.dim()))
+        stacked = AShare(party, x.a.expand(nbits, *x.shape), x.b.expand(nbits, *x.shape), x.frac)
+        below = msb(stacked.add_public_ring(-powers))  # [x < 2^k]
+        h = b2a(below.not_bits())
+        zero = AShare(party, torch.zeros_like(h.a[:1]), torch.zeros_like(h.b[:1]), 0)
+        return h - cat([h[1:], zero])
 
 
 def _weighted_onehot(onehot: AShare, weights: list[int], frac: int) -> AShare:
@@ -95,15 +101,48 @@ def _weighted_onehot(onehot: AShare, weights: list[int], frac: int) -> AShare:
     return AShare(onehot.party, (onehot.a * w).sum(0), (onehot.b * w).sum(0), frac)
 
 
-def _normalize(x: AShare) -> tuple[AShare, AShare]:
-    """(m, onehot) with x = m * 2^(k - F + 1), m in [0.5, 1) at NEWTON_FRAC bits."""
+def _normalize_factor(x: AShare) -> tuple[AShare, AShare]:
+    """(factor, onehot): x * factor = m at 58 fractional bits with m in [0.5, 1), x = m * 2^(k - F + 1)."""
     nbits = approx.NORM_BITS
     f = x.frac
     onehot = _msb_onehot(x, nbits)
     scale = 58 - f  # x_int * factor < 2^(k+1) * 2^(scale + f - k - 1) = 2^58
-    factor = _weighted_onehot(onehot, [1 << (scale + f - k - 1) for k in range(nbits)], scale)
-    m = mul(x, factor, out_frac=approx.NEWTON_FRAC)
-    return m, onehot
+    return _weighted_onehot(onehot, [1 << (scale + f - k - 1) for k in range(nbits)], scale), onehot
+
+
+def _normalize(x: AShare) -> tuple[AShare, AShare]:
+    """(m, onehot) with x = m * 2^(k - F + 1), m in [0.5, 1) at NEWTON_FRAC bits."""
+    factor, onehot = _normalize_factor(x)
+    return mul(x, factor, out_frac=approx.NEWTON_FRAC), onehot
+
+
+def _reciprocal_scale(onehot: AShare, f: int) -> tuple[AShare, int]:
+    """s = 2^-(k - F + 1) (so 1/x = (1/m) * s) at NORM_BITS - F fractional bits."""
+    s_frac = approx.NORM_BITS - f
+    return _weighted_onehot(onehot, [1 << (s_frac - (k - f + 1)) for k in range(approx.NORM_BITS)], s_frac), s_frac
+
+
+def _reciprocal_mantissa(m: AShare) -> AShare:
+    """1/m for m in [0.5, 1) at NEWTON_FRAC bits; returns it at 20 bits (in (1, 2]).
+
+    The linear initial guess y0 = a + b m, then RECIPROCAL_NEWTON_STEPS Newton steps
+    y' = y (2 - m y) written as y_(n+1) = y_n (1 + e_n), e_(n+1) = e_n^2 with e_0 = 1 - m y0
+    (the same iterates): each step's square and product share their rounds, so three
+    steps cost 2 + 2 + 2 rounds after e_0 instead of 4 each.
+    """
+    nf = approx.NEWTON_FRAC
+    a, b = approx.RECIPROCAL_INIT
+    y = mul_public(m, b) + a
+    e = (-mul(m, y)) + 1.0
+    steps = approx.RECIPROCAL_NEWTON_STEPS
+    for step in range(steps):
+        last = step == steps - 1
+        one_plus = e + 1.0
+        if last:
+            y = mul(y, one_plus, out_frac=20)
+        else:
+            y, e = mul_many([(y, one_plus, nf), (e, e, nf)])
+    return y
 
 
 def reciprocal(x: AShare, split: bool = False):
@@ -115,41 +154,53 @@ def reciprocal(x: AShare, split: bool = False):
     """
     party = x.party
     f = x.frac
-    nf = approx.NEWTON_FRAC
     with party.label("reciprocal"):
         m, onehot = _normalize(x)
-        a, b = approx.RECIPROCAL_INIT
-        y = mul_public(m, b) + a
-        for step in range(approx.RECIPROCAL_NEWTON_STEPS):
-            last = step == approx.RECIPROCAL_NEWTON_STEPS - 1
-            t = (-mul(m, y)) + 2.0
-            y = mul(y, t, out_frac=20 if last else nf)
-        s_frac = approx.NORM_BITS - f
-        s = _weighted_onehot(onehot, [1 << (s_frac - (k - f + 1)) for k in range(approx.NORM_BITS)], s_frac)
+        y = _reciprocal_mantissa(m)
+        s, _ = _reciprocal_scale(onehot, f)
         if split:
             return y, s
         return mul(y, s, out_frac=f)
+
+
+def _rsqrt_mantissa(m: AShare, out_frac: int) -> AShare:
+    """1/sqrt(m) for m in [0.5, 1) at NEWTON_FRAC bits, returned at out_frac bits.
+
+    Quadratic initial guess (approx.RSQRT_INIT) and RSQRT_NEWTON_STEPS Newton steps
+    y' = (3y - (m y) y^2) / 2: y^2 and m y share their rounds, then one fused
+    product-and-truncation gives y' (4 rounds a step instead of 6).
+    """
+    party = m.party
+    nf = approx.NEWTON_FRAC
+    c0, c1, c2 = approx.RSQRT_INIT
+    m2 = mul(m, m)
+    k1, k2 = int(encode(c1, FRAC_BITS)), int(encode(c2, FRAC_BITS))
+    y = truncate_many(party, [(m.a * k1 + m2.a * k2, nf + FRAC_BITS, nf)])[0] + c0
+    steps = approx.RSQRT_NEWTON_STEPS
+    for step in range(steps):
+        target = out_frac if step == steps - 1 else nf
+        y2, my = mul_many([(y, y, nf), (m, y, nf)])
+        # 3y at 2 nf bits minus (m y) y^2 at 2 nf bits, read at 2 nf + 1 bits: the halving is exact.
+        z = ((y.a * 3) << nf) - product_additive(my, y2)
+        y = truncate_many(party, [(z, 2 * nf + 1, target)])[0]
+    return y
+
+
+def _rsqrt_scale(onehot: AShare, f: int, factor: float = 1.0) -> tuple[AShare, int]:
+    """s = factor * 2^(-(k - F + 1) / 2) at 32 fractional bits (1/sqrt(x) = s / sqrt(m))."""
+    g_frac = RSQRT_SCALE_FRAC
+    g = [round(factor * 2.0 ** (g_frac - (k - f + 1) / 2)) for k in range(approx.NORM_BITS)]
+    return _weighted_onehot(onehot, g, g_frac), g_frac
 
 
 def rsqrt(x: AShare) -> AShare:
     """1/sqrt(x) for 0 < x < 2^22; relative error <= 1e-3 on [1e-3, 1e3]."""
     party = x.party
     f = x.frac
-    nf = approx.NEWTON_FRAC
     with party.label("rsqrt"):
         m, onehot = _normalize(x)
-        c0, c1, c2 = approx.RSQRT_INIT
-        m2 = mul(m, m)
-        y = mul_public(m, c1) + mul_public(m2, c2) + c0
-        for step in range(approx.RSQRT_NEWTON_STEPS):
-            last = step == approx.RSQRT_NEWTON_STEPS - 1
-            y2 = mul(y, y)
-            t = (-mul(m, y2)) + 3.0
-            y = mul(y, t, out_frac=nf - 1)  # y * t / 2: keep nf - 1 bits, read as nf
-            y = y.with_frac(nf) if not last else truncate(y.with_frac(nf), nf - 20)
-        g_frac = 32
-        g = [round(2.0 ** (g_frac - (k - f + 1) / 2)) for k in range(approx.NORM_BITS)]
-        s = _weighted_onehot(onehot, g, g_frac)
+        y = _rsqrt_mantissa(m, 20)
+        s, _ = _rsqrt_scale(onehot, f)
         return mul(y, s, out_frac=f)
 
 
@@ -206,13 +257,19 @@ def _gelu_paper(x: AShare) -> AShare:
 def softmax(x: AShare, dim: int = -1, mask: torch.Tensor | None = None, temperature: float = 1.0) -> AShare:
     """The seed's softmax: exp(x/T - max(x/T)) / sum, with an optional public boolean
     mask (True = attend); masked entries get probability exactly 0.
-    Max abs error <= 1e-3 for logits in [-20, 20]."""
+    Max abs error <= 1e-3 for logits in [-20, 20].
+
+    A power-of-two temperature is a truncation of x (2 rounds, exact to an ulp) rather
+    than a multiplication by 1/T; the exp values are scaled by the reciprocal's power of
+    two in the same round as the mantissa's normalisation, so one multiplication by the
+    reciprocal mantissa finishes the probabilities.
+    """
     party = x.party
     with party.label("softmax"):
         if dim not in (-1, x.dim() - 1):
             x = x.transpose(dim, -1)
         if temperature != 1.0:
-            x = mul_public(x, 1.0 / temperature)
+            x = _scale_by(x, 1.0 / temperature)
         if mask is not None:
             keep = torch.broadcast_to(mask, x.shape).to(RING_DTYPE)
             x = x.mul_int(keep).add_public_ring((1 - keep) * int(encode(-1e4, x.frac)))
@@ -220,12 +277,25 @@ def softmax(x: AShare, dim: int = -1, mask: torch.Tensor | None = None, temperat
         e = exp(z)
         if mask is not None:
             e = e.mul_int(keep)
-        y, s = reciprocal(e.sum(-1, keepdim=True), split=True)
-        p = mul(e, y.broadcast_to(e.shape), out_frac=x.frac)
-        p = mul(p, s.broadcast_to(e.shape), out_frac=x.frac)
+        total = e.sum(-1, keepdim=True)
+        with party.label("reciprocal"):
+            factor, onehot = _normalize_factor(total)
+            s, _ = _reciprocal_scale(onehot, total.frac)
+            m, es = mul_many([(total, factor, approx.NEWTON_FRAC),
+                              (e, s.broadcast_to(e.shape), SOFTMAX_NUMERATOR_FRAC)])
+            y = _reciprocal_mantissa(m)
+        p = mul(es, y.broadcast_to(es.shape), out_frac=x.frac)
         if dim not in (-1, x.dim() - 1):
             p = p.transpose(dim, -1)
         return p
+
+
+def _scale_by(x: AShare, value: float) -> AShare:
+    """x * value for a public real; a power of two 2^-j (j >= 1) is the truncation by j bits."""
+    mantissa, exponent = math.frexp(value)
+    if mantissa == 0.5 and exponent <= 0:
+        return truncate(x.with_frac(x.frac + 1 - exponent), 1 - exponent)
+    return mul_public(x, value)
 
 
 def layernorm(
@@ -237,19 +307,37 @@ def layernorm(
     """LayerNorm over the last axis: (x - mean) * rsqrt(var + eps) * gamma + beta.
 
     The variance is accumulated at 2F bits before one truncation, so it is exact
-    to an ulp; valid while var < 2^22 and |x - mean| < 2^13.
+    to an ulp; valid while sum((x - mean)^2) < 2^22, |x - mean| < 2^13 and |gamma| < 64.
+
+    Rounds (30, was 51): the mean (2); the sum of squares and (x - mean) * gamma in one
+    truncation (2); rsqrt of n var + n eps = sum((x - mean)^2) + n eps, whose 1/n is folded
+    into the public power-of-two scale as sqrt(n) (10 to normalise; the mantissa and
+    (x - mean) * gamma * scale in one multiplication, 2; the mantissa's rsqrt, 12); and one
+    last multiplication by the rsqrt mantissa (2).
     """
     party = x.party
     f = x.frac
     n = x.shape[-1]
     with party.label("layernorm"):
         centred = x - x.mean(-1, keepdim=True)
-        sq = truncate(mul(centred, centred, out_frac=2 * f).sum(-1, keepdim=True), f)
-        var = mul_public(sq, 1.0 / n, frac=VARIANCE_CONST_FRAC) + eps
-        r = rsqrt(var)
-        out = mul(centred, r.broadcast_to(centred.shape))
-        if gamma is not None:
-            out = mul(out, gamma.broadcast_to(out.shape)) if isinstance(gamma, AShare) else mul_public(out, gamma)
+        sq = product_additive(centred, centred).sum(-1, keepdim=True)  # frac 2f, exact
+        if gamma is None:
+            var_n, scaled = truncate_many(party, [(sq, 2 * f, f)])[0], centred
+        elif isinstance(gamma, AShare):
+            var_n, scaled = truncate_many(party, [(sq, 2 * f, f),
+                                                  (product_additive(centred, gamma.broadcast_to(centred.shape)),
+                                                   f + gamma.frac, f)])
+        else:
+            k = encode(gamma.to(torch.float64), FRAC_BITS)
+            var_n, scaled = truncate_many(party, [(sq, 2 * f, f), (centred.a * k, f + FRAC_BITS, f)])
+        var_n = var_n + n * eps  # n (var + eps)
+        with party.label("rsqrt"):
+            factor, onehot = _normalize_factor(var_n)
+            s, s_frac = _rsqrt_scale(onehot, f, factor=math.sqrt(n))
+            m, scaled = mul_many([(var_n, factor, approx.NEWTON_FRAC),
+                                  (scaled, s.broadcast_to(scaled.shape), LAYERNORM_SCALED_FRAC)])
+            y = _rsqrt_mantissa(m, 20)
+        out = mul(scaled, y.broadcast_to(scaled.shape), out_frac=f)
         if beta is not None:
             out = out + (beta.broadcast_to(out.shape) if isinstance(beta, AShare) else beta)
         return out
