@@ -240,6 +240,33 @@ def test_a_uav_tasked_beyond_a_zone_inspects_instead_of_taking_turns_with_the_re
     assert _expert(m, v) == "Inspect point (46, 30) from 15 m altitude"
 
 
+def test_a_wall_beside_the_inspection_point_is_not_an_obstacle_ahead():
+    """urban-4: UAV 3 over its inspection point (46, 30) faces B3's wall 6 m away; it is not flying towards it, so
+    the caption has no obstacle ahead (it climbed to 55 m and came down to look again, for ever).  The leader on
+    the leg to waypoint 1 with the same wall ahead climbs."""
+    from scenarios.scenario import load_scenario
+
+    sc = load_scenario("urban-4")
+    m = Mission(sc, 3)
+    m.update(_snap(0.0, (20, 47, 0), landed=True, armed=False), {})
+    m.command_completed(c.TakeOff(altitude_m=25))
+    m.events[0].status = "pending"
+
+    def facing_b3(pos, d):
+        return VehicleSnapshot(20.0, pos, (0.0, 0.0, 0.0), 0.0, 90.0, True, False, {"front": d})
+
+    over = facing_b3((46.0, 30.0, -20.0), 6.0)
+    m.update(over, {})
+    assert _expert(m, over) == "Inspect point (46, 30) from 15 m altitude"
+    lead = Mission(sc, 0)
+    lead.update(_snap(0.0, (20, 38, 0), landed=True, armed=False), {})
+    lead.command_completed(c.TakeOff(altitude_m=25))
+    lead.reached, lead.step, lead.phase = 2, 2, Phase.TRANSIT
+    on_leg = facing_b3((40.0, 25.0, -25.0), 12.0)  # waypoint 1 (75, 45) is 30 degrees off the nose, 40 m away
+    lead.update(on_leg, {})
+    assert _expert(lead, on_leg) == "Climb to 55 m altitude to clear obstacle"
+
+
 def test_swarm_beacons_are_signed_checked_and_not_replayable(tmp_path):
     from protocol.pki import init_deployment
 

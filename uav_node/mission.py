@@ -85,6 +85,11 @@ ATTITUDE_ERROR_DEG = 5.0
 ORIENTATION_RAYS = {0: "front", 1: "front_right", 2: "right", 3: "back_right", 4: "back", 5: "back_left",
                     6: "left", 7: "front_left", 25: "down"}
 MAV_LANDED_STATE_ON_GROUND = 1
+# The forward ray's hit is an obstacle on the path only when the UAV has a level leg to fly towards it: its next
+# point (waypoint slot, task, home) is farther than LEG_MIN_M away, within AHEAD_CONE_DEG of the nose (the rays
+# are 45 degrees apart: a leg between the front and a front-side ray still counts) and beyond the hit.
+LEG_MIN_M = 1.0  # uav_node.node.ARRIVE_TOLERANCE_M: closer than this the UAV is at its point, not flying a leg
+AHEAD_CONE_DEG = 45.0
 FLYING_THE_MISSION = ("formation_change", "transit", "survey")  # members the formation is judged on
 STEPPING = ("on_ground", *FLYING_THE_MISSION)  # members the swarm waits for at a step (not going home, not ended)
 ENDED = "ended"  # the phase a beacon carries once the mission has ended
@@ -426,6 +431,37 @@ class Mission:
                 kept[name] = d
         return cap.identify_hits(v.position, v.yaw_deg, kept, self.scenario.buildings)
 
+    def path_target(self) -> tuple[float, float]:
+        """Where this UAV's next level leg goes: its pending task's point, home, or its slot around the waypoint."""
+        if self.going_home:
+            return self.home[0], self.home[1]
+        task = next((e for e in self.events if e.status == "pending" and e.tasking and e.spec.location is not None),
+                    None)
+        if task is not None:
+            return float(task.spec.location[0]), float(task.spec.location[1])
+        wp = self.next_waypoint()
+        if wp is None:
+            return self.home[0], self.home[1]
+        if self.formation is not None and self.n > 1:
+            slot = geo.formation_target(wp, self.formation, self.n, self.uav_id)
+            return float(slot[0]), float(slot[1])
+        return wp[0], wp[1]
+
+    def obstacle_on_path(self, v: VehicleSnapshot, hits: Mapping[str, cap.RangeHit]) -> dict[str, cap.RangeHit]:
+        """The hits without the forward one when it is not on the path ahead (see LEG_MIN_M): a UAV descending onto
+        its inspection point beside a tower, or hovering at its slot facing a wall, has nothing ahead to climb over
+        (it climbed, then came down to look again, for ever)."""
+        front = hits.get(cap.AHEAD_RAY)
+        if front is None:
+            return dict(hits)
+        tx, ty = self.path_target()
+        dx, dy = tx - v.position[0], ty - v.position[1]
+        leg = math.hypot(dx, dy)
+        off = abs((math.degrees(math.atan2(dy, dx)) - v.yaw_deg + 180.0) % 360.0 - 180.0) if leg > 0 else 180.0
+        if leg > LEG_MIN_M and off <= AHEAD_CONE_DEG and front.distance_m < leg:
+            return dict(hits)
+        return {k: h for k, h in hits.items() if k != cap.AHEAD_RAY}
+
     def observation(self, v: VehicleSnapshot, peers: Mapping[int, object], *, link_pct: float = 100.0
                     ) -> cap.Observation:
         """This cycle's Observation for the captioner (call `update` first)."""
@@ -436,7 +472,8 @@ class Mission:
         return cap.Observation(
             uav_id=self.uav_id, swarm_size=self.n, position=v.position, velocity=v.velocity,
             battery_pct=v.battery_pct, link_pct=link_pct, home=self.home[:2], plan=self.plan(), landed=v.landed,
-            obstacles=self.obstacle_hits(v, others), movers_tracked=0, no_fly_zones=tuple(sc.no_fly_zones),
+            obstacles=self.obstacle_on_path(v, self.obstacle_hits(v, others)), movers_tracked=0,
+            no_fly_zones=tuple(sc.no_fly_zones),
             events=tuple(self.pending_events()), others=members, visibility_pct=sc.visibility_pct,
             wind_ned=tuple(sc.wind.mean), gust_ms=gust, time_of_day=time.strftime("%H:%M"),
             building_count=len(sc.buildings))
