@@ -386,10 +386,11 @@ def _batch_program(ctx, entries, model):
     shares_per_request = []
     for header, inputs in entries:
         request_id = bytes.fromhex(header.request_id)
-        shares_per_request.append({
-            spec.name: io.receive_client_share(ctx, inp, tuple(spec.shape), idx, nonce_id=request_id)
-            for idx, (spec, inp) in enumerate(zip(header.inputs, inputs, strict=True))
-        })
+        with ctx.label("input"):  # boolean inputs (a prompt's bit-packed one-hot) cost one B2A here
+            shares_per_request.append({
+                spec.name: io.receive_client_input(ctx, inp, tuple(spec.shape), idx, nonce_id=request_id)
+                for idx, (spec, inp) in enumerate(zip(header.inputs, inputs, strict=True))
+            })
     outputs: list[dict | None] = [None] * len(entries)
     groups: dict[str, list[int]] = {}
     for k, (header, _) in enumerate(entries):

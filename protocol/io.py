@@ -8,6 +8,11 @@ component 0 = PRG(seed0), component 1 = PRG(seed1), component 2 = x - c0 - c1.
   party 2 (holds c2, c0) receives c2 + seed0               = 16 + 8n bytes
   total upload 16n + 64 bytes (plus one 88-byte frame header per message),
 instead of 48n for sending every party both of its components.
+
+Boolean client input (`client_share_bits`, for 0/1 tensors such as a prompt's one-hot): the same
+scheme over XOR with bit-packed components, so parties 1 and 2 receive 16 + n/8 bytes instead of
+16 + 8n; the parties turn it into an arithmetic share with one B2A (2 rounds, party to party):
+a 64-token prompt over a 2048-token vocabulary uploads 16 KiB per party instead of 1 MiB.
 """
 
 from __future__ import annotations
@@ -31,6 +36,26 @@ def _seed_nonce(session_id: bytes, input_id: int, component: int) -> bytes:
 
 def _expand(seed: bytes, session_id: bytes, input_id: int, component: int, shape) -> torch.Tensor:
     return PRG(seed, _seed_nonce(session_id, input_id, component)).random(tuple(shape))
+
+
+def packed_bytes(shape) -> int:
+    """Bytes of a bit-packed 0/1 tensor of `shape` (8 bits per byte, the last byte zero-padded)."""
+    n = 1
+    for d in shape:
+        n *= int(d)
+    return (n + 7) // 8
+
+
+def _expand_bits(seed: bytes, session_id: bytes, input_id: int, component: int, shape) -> torch.Tensor:
+    """A pseudorandom 0/1 uint8 tensor of `shape` (one PRG bit per element)."""
+    from protocol.boolean import plane_to_bits
+
+    n = packed_bytes(shape) * 8
+    packed = PRG(seed, _seed_nonce(session_id, input_id, component)).random((n // 8,), torch.uint8)
+    count = 1
+    for d in shape:
+        count *= int(d)
+    return plane_to_bits(packed, count).reshape(tuple(shape))
 
 
 # -- inputs from a party ------------------------------------------------------
@@ -80,10 +105,11 @@ class ClientInput:
     shape: tuple[int, ...]
     frac: int
     seeds: dict[int, bytes]  # component index -> 16-byte seed
-    component: tuple[int, torch.Tensor] | None  # (component index, full component)
+    component: tuple[int, torch.Tensor] | None  # (component index, full component; bit-packed uint8 for "bits")
+    kind: str = "ring"  # "ring": additive over Z_2^64; "bits": XOR-shared 0/1 values
 
     def upload_bytes(self) -> int:
-        full = self.component[1].numel() * 8 if self.component else 0
+        full = self.component[1].numel() * self.component[1].element_size() if self.component else 0
         return KEY_BYTES * len(self.seeds) + full
 
 
@@ -102,6 +128,67 @@ def client_share(value, session_id: bytes, input_id: int, frac: int = FRAC_BITS)
     ]
 
 
+def client_share_bits(bits, session_id: bytes, input_id: int) -> list[ClientInput]:
+    """Seed-compressed XOR sharing of a 0/1 tensor by a client, the third component bit-packed."""
+    from protocol.boolean import bits_to_plane
+
+    bits = torch.as_tensor(bits)
+    if bits.is_floating_point() or bits.numel() and not bool(((bits == 0) | (bits == 1)).all()):
+        raise ShareError("boolean client inputs must hold only 0 and 1")
+    bits = bits.to(torch.uint8)
+    shape = tuple(bits.shape)
+    seed0, seed1 = fresh_key(), fresh_key()
+    c2 = bits ^ _expand_bits(seed0, session_id, input_id, 0, shape) ^ _expand_bits(seed1, session_id, input_id, 1,
+                                                                                    shape)
+    packed = bits_to_plane(c2.reshape(-1))
+    return [
+        ClientInput(input_id, shape, 0, {0: seed0, 1: seed1}, None, "bits"),
+        ClientInput(input_id, shape, 0, {1: seed1}, (2, packed), "bits"),
+        ClientInput(input_id, shape, 0, {0: seed0}, (2, packed), "bits"),
+    ]
+
+
+def receive_client_input(
+    party: Party, msg: ClientInput, shape, input_id: int, nonce_id: bytes | None = None
+) -> AShare:
+    """A client input of either kind as an arithmetic share (bits: converted with one B2A, 2 rounds)."""
+    if msg.kind == "bits":
+        from protocol.boolean import b2a
+
+        return b2a(receive_client_bits(party, msg, shape, input_id, nonce_id))
+    return receive_client_share(party, msg, shape, input_id, nonce_id)
+
+
+def receive_client_bits(
+    party: Party, msg: ClientInput, shape, input_id: int, nonce_id: bytes | None = None
+) -> BShare:
+    """Check a client's boolean input against the public metadata and expand it to 0/1 uint8 bit shares."""
+    from protocol.boolean import plane_to_bits
+
+    nonce_id = party.session_id if nonce_id is None else nonce_id
+    shape = tuple(shape)
+    if msg.kind != "bits" or msg.shape != shape or msg.input_id != input_id:
+        raise ShareError(f"client input {msg.input_id} of shape {msg.shape} does not match "
+                         f"the expected boolean input {input_id} of shape {shape}")
+    own = {party.index, (party.index + 1) % 3}
+    comps: dict[int, torch.Tensor] = {}
+    for comp, seed in msg.seeds.items():
+        if comp not in own or not isinstance(seed, bytes) or len(seed) != KEY_BYTES:
+            raise ShareError("client input carries a malformed or misaddressed seed")
+        comps[comp] = _expand_bits(seed, nonce_id, input_id, comp, shape)
+    if msg.component is not None:
+        comp, packed = msg.component
+        if comp not in own or packed.dtype != torch.uint8 or tuple(packed.shape) != (packed_bytes(shape),):
+            raise ShareError("client input carries a malformed or misaddressed component")
+        count = 1
+        for d in shape:
+            count *= int(d)
+        comps[comp] = plane_to_bits(packed, count).reshape(shape)
+    if set(comps) != own:
+        raise ShareError("client input lacks a component this party must hold")
+    return BShare(party, comps[party.index], comps[(party.index + 1) % 3])
+
+
 def receive_client_share(
     party: Party, msg: ClientInput, shape, input_id: int, nonce_id: bytes | None = None
 ) -> AShare:
@@ -113,7 +200,7 @@ def receive_client_share(
     """
     nonce_id = party.session_id if nonce_id is None else nonce_id
     shape = tuple(shape)
-    if msg.shape != shape or msg.input_id != input_id:
+    if msg.kind != "ring" or msg.shape != shape or msg.input_id != input_id:
         raise ShareError(f"client input {msg.input_id} of shape {msg.shape} does not match "
                          f"the expected input {input_id} of shape {shape}")
     own = {party.index, (party.index + 1) % 3}

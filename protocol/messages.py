@@ -20,12 +20,12 @@ import hashlib
 import json
 import re
 import struct
-from typing import Annotated
+from typing import Annotated, Literal
 
 import torch
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from protocol import framing
+from protocol import framing, io
 from protocol.errors import FrameError
 from protocol.io import ClientInput
 from protocol.prg import KEY_BYTES
@@ -51,6 +51,9 @@ class InputSpec(BaseModel):
     name: Annotated[str, Field(max_length=64)]
     shape: Annotated[list[Annotated[int, Field(ge=0, le=1 << 24)]], Field(max_length=framing.MAX_DIMS)]
     frac: Annotated[int, Field(ge=0, le=40)]
+    # "ring": an additive share over Z_2^64 (full component: int64, the input's shape); "bits": XOR-shared
+    # 0/1 values (full component: bit-packed uint8, io.packed_bytes(shape) bytes), converted by the parties.
+    kind: Literal["ring", "bits"] = "ring"
 
     @field_validator("shape")
     @classmethod
@@ -168,7 +171,7 @@ def encode_request(
     specs, parts, frames = [], [], []
     for name, per_party in inputs:
         msg = per_party[party]
-        specs.append(InputSpec(name=name, shape=list(msg.shape), frac=msg.frac))
+        specs.append(InputSpec(name=name, shape=list(msg.shape), frac=msg.frac, kind=msg.kind))
         parts.append(PartyInputPart(
             seeds={c: s.hex() for c, s in msg.seeds.items()},
             full_component=None if msg.component is None else msg.component[0],
@@ -199,14 +202,20 @@ def decode_request(data: bytes, party: int) -> tuple[RequestHeader, list[ClientI
             raise MessageError(f"input '{spec.name}' does not carry exactly this party's two components")
         if any(len(s) != KEY_BYTES for s in seeds.values()):
             raise MessageError("malformed seed")
+        if spec.kind == "bits" and spec.frac != 0:
+            raise MessageError(f"boolean input '{spec.name}' must have frac 0")
         component = None
         if part.full_component is not None:
+            if spec.kind == "bits":
+                shape, dtype = (io.packed_bytes(spec.shape),), torch.uint8
+            else:
+                shape, dtype = tuple(spec.shape), torch.int64
             tensor = framing.decode_frame(
                 frames[frame_idx], session_id=request_id, seq=frame_idx, sender=CLIENT_SENDER, receiver=party,
-                label="input", shape=tuple(spec.shape), dtype=torch.int64)
+                label="input", shape=shape, dtype=dtype)
             component = (part.full_component, tensor)
             frame_idx += 1
-        inputs.append(ClientInput(idx, tuple(spec.shape), spec.frac, seeds, component))
+        inputs.append(ClientInput(idx, tuple(spec.shape), spec.frac, seeds, component, spec.kind))
     return header, inputs
 
 

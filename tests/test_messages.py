@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import random
@@ -107,3 +108,31 @@ def test_result_round_trip_and_wrong_request():
 def test_error_report_round_trip():
     report = messages.decode_error(messages.encode_error("ab" * 16, 1, "bad input"))
     assert report.party == 1 and report.reason == "bad input"
+
+
+def test_boolean_input_round_trip_carries_the_packed_component_and_its_kind():
+    onehot = torch.nn.functional.one_hot(torch.tensor([[3, 1, 4]]), 16)
+    request_id = os.urandom(16)
+    parts = io.client_share_bits(onehot, request_id, 0)
+    digests = set()
+    for party in range(3):
+        data = messages.encode_request(deployment=DEPLOYMENT, client="uav-1", request_id=request_id,
+                                       program="gpt2.generate", params={}, inputs=[("prompt", parts)], party=party)
+        header, (inp,) = messages.decode_request(data, party)
+        digests.add(header.public_digest())
+        assert header.inputs[0].kind == "bits" and inp.kind == "bits" and inp.shape == (1, 3, 16)
+        if inp.component is not None:
+            assert inp.component[1].dtype == torch.uint8 and inp.component[1].shape == (6,)
+    assert len(digests) == 1
+
+
+def test_boolean_input_with_a_ring_sized_component_is_refused():
+    onehot = torch.nn.functional.one_hot(torch.tensor([[3, 1, 4]]), 16)
+    request_id = os.urandom(16)
+    bits = io.client_share_bits(onehot, request_id, 0)
+    ring_parts = io.client_share(onehot.to(torch.int64), request_id, 0, frac=0)
+    forged = [dataclasses.replace(bits[p], component=ring_parts[p].component) for p in range(3)]
+    data = messages.encode_request(deployment=DEPLOYMENT, client="uav-1", request_id=request_id,
+                                   program="gpt2.generate", params={}, inputs=[("prompt", forged)], party=1)
+    with pytest.raises(FrameError):
+        messages.decode_request(data, 1)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
 import pytest
 import torch
 from hypothesis import given, settings
@@ -328,3 +329,49 @@ def test_setup_refuses_a_peer_with_other_engine_parameters():
     for t in threads:
         t.join()
     assert all(e is not None and "different protocol version" in str(e) for e in errors)
+
+
+# -- boolean client input (a prompt's one-hot) -----------------------------------------------
+def _receive_bits(party, msgs, shape, input_id):
+    x = io.receive_client_input(party, msgs[party.index], shape, input_id)
+    return io.reveal(x), x.frac
+
+
+@pytest.mark.parametrize("shape", [(1,), (13,), (2, 3, 64), (1, 5, 2048)])
+def test_boolean_client_share_becomes_the_arithmetic_bits(shape, gen):
+    bits = torch.randint(0, 2, shape, generator=gen, dtype=torch.int64)
+    sid = new_session_id()
+    msgs = io.client_share_bits(bits, sid, input_id=1)
+    for revealed, frac in run(_receive_bits, msgs, shape, 1, session_id=sid):
+        assert torch.equal(revealed, bits) and frac == 0
+
+
+def test_boolean_client_upload_is_bit_packed():
+    shape = (1, 64, 2048)  # a 64-token prompt over the command model's vocabulary
+    onehot = torch.nn.functional.one_hot(torch.arange(64).reshape(1, 64), 2048)
+    msgs = io.client_share_bits(onehot, new_session_id(), input_id=0)
+    assert [m.upload_bytes() for m in msgs] == [32, 16 + 16384, 16 + 16384]
+    assert all(m.kind == "bits" and m.shape == shape for m in msgs)
+    # party 1's component alone is uniformly random bits, not the one-hot
+    comp = msgs[1].component[1]
+    assert comp.dtype == torch.uint8 and 0.4 < float(np.unpackbits(comp.numpy()).mean()) < 0.6
+
+
+def test_boolean_client_share_rejects_non_bits_and_mismatched_kinds():
+    with pytest.raises(ShareError, match="only 0 and 1"):
+        io.client_share_bits(torch.tensor([0, 2, 1]), new_session_id(), input_id=0)
+    ring_msgs = io.client_share(torch.ones(8), new_session_id(), input_id=0)
+    bit_msgs = io.client_share_bits(torch.ones(8, dtype=torch.int64), new_session_id(), input_id=0)
+
+    def prog(party):
+        with pytest.raises(ShareError, match="does not match"):
+            io.receive_client_bits(party, ring_msgs[party.index], (8,), 0)
+        with pytest.raises(ShareError, match="does not match"):
+            io.receive_client_share(party, bit_msgs[party.index], (8,), 0)
+        if party.index == 1:
+            short = dataclasses.replace(bit_msgs[1], component=(2, bit_msgs[1].component[1][:0]))
+            with pytest.raises(ShareError, match="malformed"):
+                io.receive_client_bits(party, short, (8,), 0)
+        return "ok"
+
+    assert run(prog) == ["ok"] * 3

@@ -63,15 +63,20 @@ class MpcClient:
 
     def call(
         self, program: str, inputs: dict[str, torch.Tensor], params: dict | None = None, *,
-        frac: int = FRAC_BITS, timeout_s: float = 60.0, raw: bool = False,
+        frac: int = FRAC_BITS, timeout_s: float = 60.0, raw: bool = False, boolean: tuple[str, ...] = (),
     ) -> dict[str, torch.Tensor]:
-        """Run `program` on secret inputs; returns decoded float64 outputs (ring values if raw)."""
+        """Run `program` on secret inputs; returns decoded float64 outputs (ring values if raw).
+
+        Inputs named in `boolean` must hold only 0 and 1; they are XOR-shared with bit-packed components
+        (io.client_share_bits: 1/64 of the upload) and the parties convert them to arithmetic shares.
+        """
         import zenoh
 
         started = time.perf_counter()
         request_id = os.urandom(16)
         rid = request_id.hex()
-        shared = [(name, io.client_share(value, request_id, idx, frac)) for idx, (name, value) in
+        shared = [(name, io.client_share_bits(value, request_id, idx) if name in boolean
+                   else io.client_share(value, request_id, idx, frac)) for idx, (name, value) in
                   enumerate(inputs.items())]
         replies: queue.SimpleQueue = queue.SimpleQueue()
         subs = [
@@ -126,12 +131,14 @@ class MpcClient:
 def generate(client: MpcClient, token_ids: list[int], vocab_size: int, max_new_tokens: int,
              eos_id: int | None = None, timeout_s: float = 600.0) -> list[int]:
     """Secure greedy generation on the deployment's shared model: the prompt is shared at the source as a
-    one-hot, and only this client reconstructs the generated token ids (truncated after eos_id, if given)."""
+    bit-packed boolean one-hot (T * V / 8 bytes to each of parties 1 and 2, 32 bytes of seeds to party 0),
+    and only this client reconstructs the generated token ids (truncated after eos_id, if given)."""
     if not token_ids or any(not 0 <= t < vocab_size for t in token_ids):
         raise ValueError("token ids must be non-empty and inside the vocabulary")
     onehot = torch.nn.functional.one_hot(torch.tensor([token_ids]), vocab_size).to(torch.int64)
     params = {"max_new_tokens": max_new_tokens} | ({"eos_id": eos_id} if eos_id is not None else {})
-    out = client.call("gpt2.generate", {"prompt": onehot}, params, frac=0, timeout_s=timeout_s, raw=True)
+    out = client.call("gpt2.generate", {"prompt": onehot}, params, frac=0, timeout_s=timeout_s, raw=True,
+                      boolean=("prompt",))
     ids = [int(t) for t in out["tokens"][0]]
     if eos_id is not None and eos_id in ids:
         ids = ids[: ids.index(eos_id) + 1]
