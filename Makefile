@@ -26,9 +26,11 @@ test: venv
 lint: venv
 	$(VENV)/bin/ruff check .
 
-# For now the demo is the engine benchmark; the end-to-end demo replaces it later.
+# The main job: the end-to-end secure swarm mission on the shipped model (docs/demo.md); the report's
+# location is printed at the end.  DEMO_ARGS passes options, e.g. DEMO_ARGS="--scenario urban-2 --max-cycles 5".
+DEMO_ARGS ?=
 demo: venv
-	$(VENV)/bin/privswarm bench ops
+	OMP_NUM_THREADS=1 $(VENV)/bin/privswarm demo --report demo-report $(DEMO_ARGS)
 
 bench: venv
 	$(VENV)/bin/privswarm bench ops

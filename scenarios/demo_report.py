@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from scenarios.mission_metrics import LATENCY_PARTS, _jsonl
+from scenarios.mission_metrics import LATENCY_PARTS, MPC_PHASES, _jsonl
 
 PLOTS = ("trajectories_3d.png", "formation_spacing.png", "latency_breakdown.png", "communication.png")
 
@@ -121,7 +121,7 @@ def plot_communication(m: dict, out: Path) -> None:
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.8))
     comm = m["communication_bytes"]
     parties = [k for k in sorted(comm) if k.startswith("party") and "->" not in k]
-    phases = ("setup", "prefill", "decode")
+    phases = MPC_PHASES
     bottom = np.zeros(len(parties))
     for ph in phases:
         v = np.array([comm[p].get(ph, 0) for p in parties]) / 1e6

@@ -44,6 +44,7 @@ CPU_WATTS_PER_CORE = 15.0
 ~8-15 W/core; the upper end, so compute energy is not understated.  An estimate, not a measurement:
 this VM exposes no RAPL counters.  Override with --cpu-watts."""
 FORMATION_PHASES = ("transit", "formation_change")
+MPC_PHASES = ("setup", "input", "prefill", "decode")  # the parties' top label paths (parties/daemon.py, gpt2.py)
 LATENCY_PARTS = ("caption", "share", "mpc_prefill", "mpc_decode", "reconstruct", "guard", "mavlink")
 _BATCH_RX = re.compile(r"event=batch_done session=(\S+) requests=(\d+) ms=(\S+) ids=(\S*) stats=(\{.*\})\s*$")
 
@@ -154,7 +155,8 @@ def cycle_rows(records: list[dict], batches: dict[int, dict[str, dict]]) -> list
                 if b is None:
                     continue
                 size = max(1, b["size"])
-                mpc[str(p)] = {"prefill": _phase(b["stats"], "prefill", "bytes") / size,
+                mpc[str(p)] = {"input": _phase(b["stats"], "input", "bytes") / size,
+                               "prefill": _phase(b["stats"], "prefill", "bytes") / size,
                                "decode": _phase(b["stats"], "decode", "bytes") / size,
                                "setup": _phase(b["stats"], "setup", "bytes") / size,
                                "total": float(b["stats"].get("bytes", 0)) / size,
@@ -382,7 +384,7 @@ def run_metrics(run, *, plaintext_check: bool, model_dir: Path | None, cpu_watts
         for p, down in enumerate(row.get("result_bytes") or []):
             comm[f"party{p}->uav"]["result"] += down
         for p, b in (row.get("mpc_bytes") or {}).items():
-            for phase in ("setup", "prefill", "decode"):
+            for phase in MPC_PHASES:
                 comm[f"party{p}"][phase] += b[phase]
             comm[f"party{p}"]["total"] += b["total"]
             for q, v in b["to"].items():
