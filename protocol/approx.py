@@ -71,9 +71,11 @@ RECIPROCAL_INIT = (2.8234036564212479, -1.8822682031011948)
 """1/m ~ a + b m on [0.5, 1): relative error 0.059; 3 Newton steps take it below 1e-9."""
 RECIPROCAL_NEWTON_STEPS = 3
 
-RSQRT_INIT = (2.2339326618483564, -2.0661805439942844, 0.83543826669465426)
-"""1/sqrt(m) ~ quadratic on [0.5, 1): relative error 0.0032; 2 Newton steps: < 1e-9."""
-RSQRT_NEWTON_STEPS = 2
+RSQRT_INIT = (2.6053046592564764, -3.6396254368604781, 2.9905086189737284, -0.95666720700271823)
+"""1/sqrt(m) ~ cubic on [0.5, 1): relative error 4.8e-4 (approx_fit); one Newton step takes it to
+1.5 * (4.8e-4)^2 = 3.5e-7, half an ulp of the 20-bit mantissa the parties keep.  (The quadratic fit,
+error 0.0032, needed 2 steps: 4 rounds more for the same 20-bit result.)"""
+RSQRT_NEWTON_STEPS = 1
 
 RECIPROCAL_REL_RANGE = (2.0**-10, 2.0**8)
 """Where reciprocal meets relative error 1e-3: above 2^8 the result 1/x < 2^-8 is

@@ -48,7 +48,7 @@ def fit_all() -> dict[str, tuple[np.ndarray, float]]:
     return {
         "gelu_even": minimax(lambda x: gelu_exact(x) - x / 2, -bound, bound, 4, variable=lambda x: x * x),
         "exp": minimax(np.exp, -14 / 64, 0.0, 4, relative=True),
-        "rsqrt": minimax(lambda m: 1 / np.sqrt(m), 0.5, 1.0, 2, relative=True),
+        "rsqrt": minimax(lambda m: 1 / np.sqrt(m), 0.5, 1.0, 3, relative=True),
         "reciprocal": minimax(lambda m: 1 / m, 0.5, 1.0, 1, relative=True),
     }
 

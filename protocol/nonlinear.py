@@ -166,16 +166,19 @@ def reciprocal(x: AShare, split: bool = False):
 def _rsqrt_mantissa(m: AShare, out_frac: int) -> AShare:
     """1/sqrt(m) for m in [0.5, 1) at NEWTON_FRAC bits, returned at out_frac bits.
 
-    Quadratic initial guess (approx.RSQRT_INIT) and RSQRT_NEWTON_STEPS Newton steps
-    y' = (3y - (m y) y^2) / 2: y^2 and m y share their rounds, then one fused
-    product-and-truncation gives y' (4 rounds a step instead of 6).
+    Cubic initial guess (approx.RSQRT_INIT) c0 + c1 m + m^2 (c2 + c3 m) in 4 rounds (m^2 and
+    c2 + c3 m share theirs), then RSQRT_NEWTON_STEPS Newton steps y' = (3y - (m y) y^2) / 2:
+    y^2 and m y share their rounds, then one fused product-and-truncation gives y' (4 rounds a step).
     """
     party = m.party
     nf = approx.NEWTON_FRAC
-    c0, c1, c2 = approx.RSQRT_INIT
-    m2 = mul(m, m)
-    k1, k2 = int(encode(c1, FRAC_BITS)), int(encode(c2, FRAC_BITS))
-    y = truncate_many(party, [(m.a * k1 + m2.a * k2, nf + FRAC_BITS, nf)])[0] + c0
+    c0, c1, c2, c3 = approx.RSQRT_INIT
+    k1, k3 = int(encode(c1, FRAC_BITS)), int(encode(c3, FRAC_BITS))
+    m2, u = truncate_many(party, [(product_additive(m, m), 2 * nf, nf), (m.a * k3, nf + FRAC_BITS, nf)])
+    u = u + c2
+    # c1 m at 2 nf bits plus m^2 (c2 + c3 m) at 2 nf bits, one truncation (|sum| < 4 * 2^56).
+    z = ((m.a * k1) << (nf - FRAC_BITS)) + product_additive(m2, u)
+    y = truncate_many(party, [(z, 2 * nf, nf)])[0] + c0
     steps = approx.RSQRT_NEWTON_STEPS
     for step in range(steps):
         target = out_frac if step == steps - 1 else nf
