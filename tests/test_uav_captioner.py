@@ -69,7 +69,18 @@ def observation_of(state: MissionState) -> cap.Observation:
         else:
             d = b - a
             normal = np.array([-d[1], d[0]]) / np.linalg.norm(d) if np.linalg.norm(d) > 1e-9 else np.array([1.0, 0])
-            zones.append(NoFlyZone(name=z.name, polygon=_square(*(mid + OFF_PATH_M * normal), 1.0)))
+            # Beside this member's path, and clear of the formation's: every member's path at its slot offset.
+            start = np.array([*pos[:2], pos[2]])
+            t3 = np.array([t.x, t.y, t.z])
+            for dist, sign in ((d_, s_) for d_ in (OFF_PATH_M, 20.0, 25.0, 28.0) for s_ in (1, -1)):
+                zone = NoFlyZone(name=z.name, polygon=_square(*(mid + sign * dist * normal), 1.0))
+                if layout is None or state.phase in (Phase.RETURNING, Phase.MISSION_COMPLETE):
+                    break
+                off = geo.formation_slots(layout, n)[state.uav_id]
+                ref = np.array([start[0] - off[0], start[1] - off[1], start[2]])
+                if gd.formation_zone_crossed([zone], np.vstack([ref, geo.leg(ref, t3)]), layout, n) is None:
+                    break
+            zones.append(zone)
     wind_to = math.radians(state.wind_dir_deg + 180.0)
     plan = cap.MissionPlan(phase=state.phase, waypoint=(state.waypoint.x, state.waypoint.y, state.waypoint.z),
                            cruise_speed_ms=state.cruise_speed_ms, mission_altitude_m=state.mission_altitude_m,

@@ -345,3 +345,30 @@ def test_inspect_goes_round_a_zone_and_other_uavs_but_not_into_a_building():
     assert np.all(pts[:-1, 2] == -25) and pts[-2][:2].tolist() == [80, 50]  # level first, then down to 15 m
     # The point inside the tower's box at 15 m: refused for the building, whatever the way.
     assert refusal("Inspect point (20, 80) from 15 m altitude", vehicle=me, others={}) is Reason.INTO_BUILDING
+
+
+def test_a_formation_reroutes_as_one_body_round_the_zone():
+    """urban-4: the wedge of four at waypoint 0 with NFZ-1 on the leg to waypoint 1.  Every member gets the same
+    reference path plus its slot offset: the paths keep the zone margin, the members keep their spacing all the way
+    (no two paths come closer than the spacing at equal progress), and each ends at its slot around the target."""
+    sc = load_scenario("urban-4")
+    layout = geo.FormationLayout.of(sc.mission.formation)
+    start = {k: geo.formation_target((42, 42, -25), layout, 4, k) for k in range(4)}
+    zone = sc.no_fly_zones[0]
+    paths = {}
+    for k in range(4):
+        me = gd.VehicleState(index=k, position=tuple(start[k]), battery_pct=90, home=(20, 38 + 3 * k, 0))
+        others = {j: tuple(p) for j, p in start.items() if j != k}
+        plan = gd.evaluate("Reroute around no-fly zone NFZ-1 to (75, 45, -25)",
+                           gd.GuardContext.from_scenario(sc, me, others))
+        assert plan.approved, plan
+        paths[k] = np.vstack([start[k], plan.points()])
+        np.testing.assert_allclose(paths[k][-1], geo.formation_target((75, 45, -25), layout, 4, k))
+        assert _min_dist_to_zone(paths[k], zone) >= gd.NFZ_PLAN_MARGIN_M - 0.05
+    for k in range(1, 4):  # a translation of the leader's path
+        np.testing.assert_allclose(paths[k] - paths[k][0], paths[0] - paths[0][0], atol=1e-9)
+    # What the caption judges (captioner._nfz): the formation's direct leg crosses NFZ-1, the planned reference path
+    # does not.
+    direct = np.array([[42, 42, -25], [75, 45, -25]], dtype=float)
+    assert gd.formation_zone_crossed(sc.no_fly_zones, direct, layout, 4) is zone
+    assert gd.formation_zone_crossed(sc.no_fly_zones, paths[0], layout, 4) is None

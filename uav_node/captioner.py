@@ -36,15 +36,18 @@ Mapping Observation -> MissionState (`TelemetryCaptioner.state`):
   known height).  clear_side: the side whose rays (front_left + left vs front_right + right)
   see farther; a tie goes right (ICAO Annex 2, 3.2.2.2: head-on traffic turns right).
   moving_obstacles: the tracker's count of movers off the path.
-- nfz: the zone the planned path (here to the waypoint, or to this member's slot around it when
-  the plan flies a formation, as the guard flies a MoveTo ... maintain formation spacing; to home
-  at the mission altitude when returning or done), flown with the guard's leg profile, enters
-  first, judged exactly as the guard judges a MoveTo (`guard.zone_crossed`), with the waypoint
-  (home) as the target; otherwise the nearest zone within NFZ_NEARBY_M of the path, off the
-  path; otherwise none.  With a tasking event pending (and not going home) the UAV's next path
-  is to the event's point, which the guard plans around the zones itself: no zone is on the
-  path then (else the reroute to the waypoint, rule 7, and the inspection, rule 9, would take
-  turns for ever on a UAV whose task lies beyond a zone).
+- nfz: the zone the planned path (here to the waypoint; to home at the mission altitude when
+  returning or done), flown with the guard's leg profile, enters first, judged exactly as the
+  guard judges a MoveTo (`guard.zone_crossed`), with the waypoint (home) as the target; when the
+  plan flies a formation, the formation's path: every member's slot offset added to the path
+  of this member's reference point (its position less its offset), as the guard reroutes a
+  formation (`guard.formation_zone_crossed`), so the members agree to reroute together;
+  otherwise the nearest zone within NFZ_NEARBY_M of the path, off the path; otherwise none.
+  With a task in the plan (`MissionPlan.task`, a pending tasking event; not going home) the
+  UAV's next path is to the task's point, which the guard plans around the zones itself: no
+  zone is on the path then (else the
+  reroute to the waypoint, rule 7, and the inspection, rule 9, would take turns for ever on a
+  UAV whose task lies beyond a zone).
 - event: the first pending tasking event (detection, operator inspect / monitor), else the
   first operator note.
 - visibility_pct, battery_pct, link_pct: copied.  wind_speed_ms / wind_dir_deg: the mean wind's
@@ -87,7 +90,7 @@ from scenarios.scenario import Building, NoFlyZone
 from scenarios.scenario import Event as ScenarioEvent
 from uav_node import geometry as geo
 from uav_node.commands import MAX_ALTITUDE_M, Side
-from uav_node.guard import zone_crossed
+from uav_node.guard import formation_zone_crossed, zone_crossed
 
 FORMATION_TOLERANCE_M = 2.0  # the guard's MIN_SEPARATION_M: farther off its slot a member may be in another's
 FORMATION_TOLERANCE_FRACTION = 0.25  # of the spacing: wide formations may drift proportionally more
@@ -133,6 +136,9 @@ class MissionPlan:
     ceiling_m: float
     survey_dwell_s: float
     formation: geo.FormationLayout | None = None
+    # The point of the pending task this UAV flies to next (None: none); the guard plans that way round the zones,
+    # so no zone is on the planned path while it is set (see the module docstring, nfz).
+    task: tuple[float, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -264,12 +270,29 @@ def planned_target(obs: Observation, phase: Phase, home: dict) -> dict:
     return _point3(obs.plan.waypoint, "the waypoint")
 
 
+def in_formation(obs: Observation, phase: Phase) -> bool:
+    return obs.plan.formation is not None and obs.swarm_size > 1 and phase not in GOING_HOME
+
+
 def path_goal(obs: Observation, phase: Phase, target: dict) -> np.ndarray:
     """Where this UAV's planned path ends: the target, or in formation (not going home) its slot around the target."""
     goal = np.array([target["x"], target["y"], target["z"]])
-    if obs.plan.formation is not None and obs.swarm_size > 1 and phase not in GOING_HOME:
+    if in_formation(obs, phase):
         goal = geo.formation_target(goal, obs.plan.formation, obs.swarm_size, obs.uav_id)
     return goal
+
+
+def _zone_on_path(obs: Observation, phase: Phase, start: np.ndarray, target: dict) -> NoFlyZone | None:
+    """The zone the planned path enters first.  In formation: the formation's path (this member's reference point,
+    its position less its slot offset, to the target, flown by every member at its offset), so all members agree
+    to reroute together, as the guard reroutes a formation (`guard.formation_zone_crossed`)."""
+    goal = np.array([target["x"], target["y"], target["z"]])
+    if not in_formation(obs, phase):
+        return zone_crossed(obs.no_fly_zones, np.vstack([start, geo.leg(start, goal)]))
+    f, n = obs.plan.formation, obs.swarm_size
+    off = geo.formation_slots(f, n)[obs.uav_id]
+    ref = np.array([start[0] - off[0], start[1] - off[1], start[2]])
+    return formation_zone_crossed(obs.no_fly_zones, np.vstack([ref, geo.leg(ref, goal)]), f, n)
 
 
 def _nfz(obs: Observation, pos: dict, target: dict, phase: Phase) -> dict | None:
@@ -278,8 +301,8 @@ def _nfz(obs: Observation, pos: dict, target: dict, phase: Phase) -> dict | None
     start = np.array([pos["x"], pos["y"], pos["z"]])
     goal = path_goal(obs, phase, target)
     path = np.vstack([start, geo.leg(start, goal)])
-    tasked = phase not in GOING_HOME and _event(obs) is not None and _event(obs).kind is not EventKind.OPERATOR_NOTE
-    crossed = None if tasked else zone_crossed(obs.no_fly_zones, path)
+    tasked = phase not in GOING_HOME and obs.plan.task is not None
+    crossed = None if tasked else _zone_on_path(obs, phase, start, target)
     if crossed is not None:
         return {"name": crossed.name, "on_path": True, "target": target}
     pts = geo.sample_polyline(path, 1.0)[:, :2]

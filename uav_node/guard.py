@@ -508,18 +508,44 @@ def _reroute(cmd: c.Reroute, ctx: GuardContext, pos: np.ndarray) -> Plan:
     if not any(z.name == cmd.zone for z in ctx.zones):
         raise _Refused(Reason.UNKNOWN_ZONE, f"{cmd.zone} is not on the map")
     target = np.array([cmd.x, cmd.y, cmd.z])
-    slots = None
-    if ctx.formation is not None and _swarm_size(ctx) > 1:
-        slots = _formation_targets(ctx, ctx.formation, target)
-        target = slots[ctx.vehicle.index]
-    _check(ctx, target[None, :], separation=slots is None)  # the target first: a refusal names it, not the path
     speed = ctx.limits.plan_speed_ms
-    if slots is None:
+    if ctx.formation is None or _swarm_size(ctx) < 2:
+        _check(ctx, target[None, :])  # the target first: a refusal names it, not the path
         path = _leg_clear_of_peers(ctx, pos, target, zones=True)
-    else:
-        path = _around(ctx, pos, target)
-        _check(ctx, np.vstack([pos, path]), slot_targets=slots)
+        return Plan(cmd, Action.GOTO, _wps(path, speed), speed_ms=speed)
+    slots = _formation_targets(ctx, ctx.formation, target)
+    mine = slots[ctx.vehicle.index]
+    _check(ctx, mine[None, :], separation=False)
+    path = _formation_around(ctx, pos, target)
+    _check(ctx, np.vstack([pos, path]), slot_targets=slots)
     return Plan(cmd, Action.GOTO, _wps(path, speed), speed_ms=speed)
+
+
+def formation_offsets(layout: geo.FormationLayout, n: int) -> np.ndarray:
+    """(n, 2) slot offsets from the reference point (the leader)."""
+    return geo.formation_slots(layout, n)
+
+
+def _formation_around(ctx: GuardContext, pos: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """The formation's way round the zones, as a rigid body: the reference point (this member's position less its
+    slot offset) is planned round every zone translated by minus each member's offset (so every member, at the
+    reference plus its offset, keeps NFZ_PLAN_MARGIN_M), and this member flies that path plus its offset.  All
+    members plan the same reference path from the same (formed) reference point: the formation holds, and no two
+    members' paths cross."""
+    n = _swarm_size(ctx)
+    offsets = formation_offsets(ctx.formation, n)
+    mine = offsets[ctx.vehicle.index]
+    ref = np.array([pos[0] - mine[0], pos[1] - mine[1], pos[2]])
+    high = max(-pos[2], -target[2])
+    zones = [_zone_polygon(z) for z in _zones_between(ctx, high, high)]
+    lim = ctx.limits
+    bounds = (lim.x_min - offsets[:, 0].min(), lim.x_max - offsets[:, 0].max(),
+              lim.y_min - offsets[:, 1].min(), lim.y_max - offsets[:, 1].max())
+    pts2 = geo.reroute_waypoints(ref, target, [z - off for z in zones for off in offsets], NFZ_PLAN_MARGIN_M,
+                                 bounds=bounds)
+    if pts2 is None:
+        raise _Refused(Reason.PATH_CROSSES_NFZ, "no way round the no-fly zones for the formation")
+    return geo.lift_path(pos, pts2 + mine, target[2])
 
 
 def _home(cmd: c.ReturnToHome, ctx: GuardContext, pos: np.ndarray, speed: float) -> Plan:
@@ -554,6 +580,21 @@ def _building_depth(b: Building, pts: np.ndarray) -> np.ndarray:
     horizontal = BUILDING_MARGIN_M - geo.box_signed_distance(pts[:, :2], (b.x, b.y), (b.size_x / 2, b.size_y / 2))
     vertical = b.height + BUILDING_MARGIN_M + pts[:, 2]
     return np.minimum(horizontal, vertical)
+
+
+def formation_zone_crossed(zones: Sequence[NoFlyZone], reference_path: np.ndarray, layout: geo.FormationLayout,
+                           n: int) -> NoFlyZone | None:
+    """The zone a formation's path enters first: the reference path (k, 3) flown by every member at its slot offset
+    (what `_formation_around` plans round), judged as `zone_crossed` judges each member's path."""
+    hits = []
+    for off in formation_offsets(layout, n):
+        path = np.asarray(reference_path, dtype=float) + np.array([off[0], off[1], 0.0])
+        pts = geo.sample_polyline(path, SAMPLE_STEP_M)
+        for z in zones:
+            inside = _zone_depth(z, pts) > DEPTH_TOL_M
+            if inside.any():
+                hits.append((int(np.argmax(inside)), z.name, z))
+    return min(hits, key=lambda h: (h[0], h[1]))[2] if hits else None
 
 
 def zone_crossed(zones: Sequence[NoFlyZone], path: np.ndarray) -> NoFlyZone | None:

@@ -396,9 +396,16 @@ class Mission:
             nxt = self.next_waypoint()
             waypoint = nxt if nxt is not None else (self.home[0], self.home[1], -alt)
             formation = self.formation
+        task = None if self.going_home else self._task_point()
         return cap.MissionPlan(phase=self.phase, waypoint=waypoint, cruise_speed_ms=self.cruise_speed_ms,
                                mission_altitude_m=alt, ceiling_m=self.ceiling_m, survey_dwell_s=self.survey_dwell_s,
-                               formation=formation)
+                               formation=formation, task=task)
+
+    def _task_point(self) -> tuple[float, float] | None:
+        """The point of the first pending tasking event (the one the caption states), if any."""
+        tasks = (e for e in self.events if e.status == "pending" and e.tasking and e.spec.location is not None)
+        pending = sorted(tasks, key=lambda e: (e.spec.t_s, e.index))
+        return (float(pending[0].spec.location[0]), float(pending[0].spec.location[1])) if pending else None
 
     def pending_events(self) -> list[EventFact]:
         pending = sorted((e for e in self.events if e.status == "pending"), key=lambda e: (e.spec.t_s, e.index))
@@ -435,10 +442,9 @@ class Mission:
         """Where this UAV's next level leg goes: its pending task's point, home, or its slot around the waypoint."""
         if self.going_home:
             return self.home[0], self.home[1]
-        task = next((e for e in self.events if e.status == "pending" and e.tasking and e.spec.location is not None),
-                    None)
+        task = self._task_point()
         if task is not None:
-            return float(task.spec.location[0]), float(task.spec.location[1])
+            return task
         wp = self.next_waypoint()
         if wp is None:
             return self.home[0], self.home[1]

@@ -18,7 +18,7 @@ buildings:
 no_fly_zones:
 # NFZ-1 sits on the direct leg from waypoint 0 to waypoint 1: the swarm reroutes around it.
 - name: NFZ-1
-  box: {x: 56, y: 44, size_x: 8, size_y: 8}
+  box: {x: 50, y: 40, size_x: 4, size_y: 4}
   min_altitude: 0
   max_altitude: 120
 - name: NFZ-2
