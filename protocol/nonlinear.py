@@ -15,8 +15,9 @@ from protocol import approx
 from protocol.arith import mul, mul_many, mul_public, product_additive, truncate, truncate_many
 from protocol.boolean import b2a, bit_mul, msb
 from protocol.compare import maximum
+from protocol.parallel import run_parallel
 from protocol.ring import FRAC_BITS, RING_DTYPE, encode
-from protocol.shares import AShare, cat, stack
+from protocol.shares import AShare, BShare, cat, stack
 
 GELU_COEF_FRAC = 30
 """Fractional bits of the GELU polynomial coefficients: the x^8 coefficient's rounding
@@ -55,23 +56,31 @@ def exp(x: AShare) -> AShare:
 
     Error: <= 1 ulp + 1e-5 relative; so relative error <= 1e-3 wherever
     e^x >= 2^-8 (x >= -5.5) and absolute error <= 2^-17 on all of x <= 0.
-    ~34 rounds.  Positive inputs are outside the range.
+    22 rounds (the clamp's comparison runs beside the polynomial).  Positive inputs are outside the range.
     """
     party = x.party
     f_in = x.frac
     internal = approx.EXP_INTERNAL_FRAC
     with party.label("exp"):
-        keep = msb(x - approx.EXP_CLAMP).not_bits()
-        # x / 2^h exactly: the same ring value read with h more fractional bits.
-        y = x.with_frac(f_in + approx.EXP_HALVINGS)
-        y = y.upscale(internal) if y.frac <= internal else truncate(y, y.frac - internal)
-        y2 = mul(y, y)
-        y34 = mul(stack([y2, y2]), stack([y, y2]))
-        coefs = _ring_coefs(approx.EXP_COEFS, internal)
-        poly = _accumulate([(y, coefs[1]), (y2, coefs[2]), (y34[0], coefs[3]), (y34[1], coefs[4])], 2 * internal)
-        poly = truncate(poly.add_public_ring(coefs[0] << internal), internal)
-        for _ in range(approx.EXP_HALVINGS):
-            poly = mul(poly, poly)
+
+        def clamp() -> BShare:
+            return msb(x - approx.EXP_CLAMP).not_bits()
+
+        def power() -> AShare:
+            # x / 2^h exactly: the same ring value read with h more fractional bits.
+            y = x.with_frac(f_in + approx.EXP_HALVINGS)
+            y = y.upscale(internal) if y.frac <= internal else truncate(y, y.frac - internal)
+            y2 = mul(y, y)
+            y34 = mul(stack([y2, y2]), stack([y, y2]))
+            coefs = _ring_coefs(approx.EXP_COEFS, internal)
+            poly = _accumulate([(y, coefs[1]), (y2, coefs[2]), (y34[0], coefs[3]), (y34[1], coefs[4])],
+                               2 * internal)
+            poly = truncate(poly.add_public_ring(coefs[0] << internal), internal)
+            for _ in range(approx.EXP_HALVINGS):
+                poly = mul(poly, poly)
+            return poly
+
+        keep, poly = run_parallel(party, clamp, power)  # the clamp's MSB rides on the polynomial's rounds
         poly = bit_mul(keep, poly)
         return truncate(poly, internal - f_in)
 
@@ -224,10 +233,14 @@ def gelu(x: AShare, variant: str = approx.DEFAULT_GELU) -> AShare:
     cf = GELU_COEF_FRAC
     with party.label("gelu"):
         bound = approx.GELU_BOUND
-        flags = msb(stack([(-x) + bound, x + bound]))  # [x > B], [x < -B]
-        t = mul(x, x)
-        t2 = mul(t, t)
-        t34 = mul(stack([t2, t2]), stack([t, t2]))
+
+        def powers() -> tuple[AShare, AShare, AShare]:
+            t = mul(x, x)
+            t2 = mul(t, t)
+            return t, t2, mul(stack([t2, t2]), stack([t, t2]))
+
+        # [x > B], [x < -B]: the range MSB (8 rounds) rides on the powers' rounds (6)
+        flags, (t, t2, t34) = run_parallel(party, lambda: msb(stack([(-x) + bound, x + bound])), powers)
         c = _ring_coefs(approx.GELU_EVEN_COEFS, cf)
         half = int(encode(0.5, cf))
         core = _accumulate([(x, half), (t, c[1]), (t2, c[2]), (t34[0], c[3]), (t34[1], c[4])], x.frac + cf)
