@@ -104,8 +104,14 @@ def party_batches(log_dir: Path) -> dict[int, dict[str, dict]]:
 
 
 def _phase(stats: dict, name: str, key: str) -> float:
+    """A phase's rounds/bytes (summed over the label paths under it) or wall ms (inclusive: the phase's own
+    path, e.g. "gpt2.generate/decode" or "input", whose time already contains its nested paths')."""
     phases = stats.get("phases", {})
-    return float(sum(v.get(key, 0) for k, v in phases.items() if k.split("/")[-1] == name))
+    matching = {k: v for k, v in phases.items() if name in k.split("/")}
+    if key == "ms":
+        own = [v.get("ms", 0.0) for k, v in matching.items() if k.split("/")[-1] == name]
+        return float(sum(own)) if own else float(max((v.get("ms", 0.0) for v in matching.values()), default=0.0))
+    return float(sum(v.get(key, 0) for v in matching.values()))
 
 
 def cycle_rows(records: list[dict], batches: dict[int, dict[str, dict]]) -> list[dict]:
