@@ -10,6 +10,9 @@ Flow of a request (all keys under privswarm/<deployment>/):
 The schedule depends only on public metadata (protocol.messages.RequestHeader's
 public digest).  Bad requests are rejected with a logged reason and the daemon
 keeps serving; a failed MPC session (timeout, lost peer) fails its batch only.
+When a link it dials (to a party j < its own index) comes up, a party echoes over it
+(ctl/<party>/<j>: ping(nonce), answered by pong(nonce)) and reopens its zenoh session
+if no echo returns (parties.link_check says why).
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from parties import generation
+from parties.link_check import LinkChecker
 from parties.programs import REGISTRY, ProgramError, lookup
 from parties.schedule import DEFAULT_ARRIVAL_DEADLINE_S, Scheduler
 from protocol import io, messages
@@ -41,6 +45,10 @@ SEEN_REQUEST_MEMORY = 100_000
 """How many recent request ids a party remembers to refuse replays."""
 TICK_S = 0.05
 """Leader's scheduling period when idle (requests are scheduled as soon as they are ready)."""
+RELINK_MIN_INTERVAL_S = 10.0
+RELINK_MAX_INTERVAL_S = 300.0
+"""Reopens of the zenoh session after failed link checks are this far apart at least (doubling while
+they keep failing, up to the maximum), so a peer that never echoes cannot keep this party relinking."""
 
 
 class DaemonConfig(BaseModel):
@@ -119,6 +127,10 @@ class PartyDaemon:
         """'have' reports not yet delivered: held while the leader's subscriber is not matched."""
         self.session: Any = None
         self.presence: Any = None
+        self._zenoh_settings: Any = None
+        self._links = LinkChecker(self._send_ctl, self._ctl_ready)
+        self._relink_interval_s = RELINK_MIN_INTERVAL_S
+        self._last_relink = -float("inf")
         self.served = 0
         self.model: generation.LoadedModel | None = None
 
@@ -131,11 +143,8 @@ class PartyDaemon:
         return [uav_name(i) for i in range(16)]
 
     def start(self) -> None:
-        import zenoh
-
         from protocol import zenoh_config as zc
         from protocol.zenoh_acl import party_acl
-        from protocol.zenoh_transport import PartyPresence
 
         cfg = self.config
         if cfg.model_shares is not None:
@@ -155,39 +164,96 @@ class PartyDaemon:
         # 30 s whatever --op-timeout says, and the party can serve nothing, not even SIGTERM, meanwhile).
         # At least 1 s, so that a short op timeout does not close links on an ordinary burst.
         tuning = zc.LinkTuning(block_wait_before_close_us=int(max(cfg.op_timeout_s, 1.0) * 1e6))
-        settings = zc.party_settings(self.index, cfg.addresses, tls=tls, insecure=cfg.insecure, bind=cfg.bind,
-                                     access_control=acl, tuning=tuning)
-        self.session = zenoh.open(zc.build_config(settings))
-        self.presence = PartyPresence(self.session, cfg.deployment, self.role)
+        self._zenoh_settings = zc.party_settings(self.index, cfg.addresses, tls=tls, insecure=cfg.insecure,
+                                                 bind=cfg.bind, access_control=acl, tuning=tuning)
+        self._open_network()
+        self._links.start()
+        log.info(_kv(event="started", role=self.role, deployment=cfg.deployment, tls=not cfg.insecure,
+                     listen=cfg.bind or cfg.addresses[self.index]))
+
+    def _open_network(self) -> None:
+        """Open the zenoh session and declare everything this party listens and publishes on."""
+        import zenoh
+
+        from protocol import zenoh_config as zc
+        from protocol.zenoh_transport import PartyPresence
+
+        self.session = zenoh.open(zc.build_config(self._zenoh_settings))
+        self.presence = PartyPresence(self.session, self.config.deployment, self.role)
         put = self._events.put
         self._entities.append(self.session.declare_subscriber(
             f"{self.base}/req/*/*/{self.index}",
             lambda s: put(("req", str(s.key_expr), s.payload.to_bytes()))))
         self._entities.append(self.session.declare_subscriber(
             f"{self.base}/ctl/*/{self.index}",
-            lambda s: put(("ctl", str(s.key_expr), s.payload.to_bytes()))))
+            lambda s: self._on_ctl_sample(str(s.key_expr), s.payload.to_bytes())))
         for j in range(3):
             if j != self.index:
                 self._ctl_pubs[j] = self.session.declare_publisher(
                     f"{self.base}/ctl/{self.index}/{j}", congestion_control=zenoh.CongestionControl.BLOCK,
                     reliability=zenoh.Reliability.RELIABLE)
-        log.info(_kv(event="started", role=self.role, deployment=cfg.deployment, tls=not cfg.insecure,
-                     listen=cfg.bind or cfg.addresses[self.index]))
+        self.presence.add_listener(self._on_presence)
+        for role in self.presence.alive():  # tokens seen before the listener was added
+            self._on_presence(role, True)
+
+    def _close_network(self) -> None:
+        for entity in [*self._entities, *self._ctl_pubs.values()]:
+            try:
+                entity.undeclare()
+            except Exception:  # session may be gone already
+                pass
+        self._entities, self._ctl_pubs = [], {}
+        if self.presence is not None:
+            self.presence.close()
+        if self.session is not None:
+            self.session.close()
+
+    # -- link checks (parties.link_check) --------------------------------------------
+    def _on_presence(self, role: str, alive: bool) -> None:
+        """zenoh callback: a link this party connects came (back) up: echo over it."""
+        if alive and role in PARTY_ROLES and PARTY_ROLES.index(role) < self.index:
+            self._links.watch(PARTY_ROLES.index(role))
+
+    def _on_ctl_sample(self, key: str, payload: bytes) -> None:
+        """zenoh callback: echoes are handled at once, other control messages on the main loop."""
+        parts = key.split("/")
+        sender = parts[3] if len(parts) == 5 else ""
+        if sender in ("0", "1", "2") and int(sender) != self.index and self._links.intercept(int(sender), payload):
+            return
+        self._events.put(("ctl", key, payload))
+
+    def _send_ctl(self, peer: int, payload: bytes) -> None:
+        self._ctl_pubs[peer].put(payload)
+
+    def _ctl_ready(self, peer: int) -> bool:
+        return bool(self._ctl_pubs[peer].matching_status.matching)
+
+    def _relink(self, peers: list[int]) -> None:
+        """Reopen the zenoh session: a link to `peers` did not echo, so one direction of it is dead."""
+        now = time.monotonic()
+        if now - self._last_relink < self._relink_interval_s:
+            log.warning(_kv(event="relink_deferred", peers=peers,
+                            wait_s=round(self._last_relink + self._relink_interval_s - now, 1)))
+            for peer in peers:  # check again later; relink then if it still does not echo
+                self._links.watch(peer)
+            return
+        recent = now - self._last_relink < RELINK_MAX_INTERVAL_S
+        self._relink_interval_s = min(2 * self._relink_interval_s, RELINK_MAX_INTERVAL_S) if recent \
+            else RELINK_MIN_INTERVAL_S
+        self._last_relink = now
+        log.warning(_kv(event="relink", role=self.role, peers=peers,
+                        reason="a link did not echo after it came up; reopening the zenoh session"))
+        self._links.reset()
+        self._close_network()
+        self._open_network()
 
     def stop(self) -> None:
         self._stop.set()
         self._events.put(("stop", "", b""))
 
     def close(self) -> None:
-        for entity in [*self._entities, *self._ctl_pubs.values()]:
-            try:
-                entity.undeclare()
-            except Exception:  # session may be gone already
-                pass
-        if self.presence is not None:
-            self.presence.close()
-        if self.session is not None:
-            self.session.close()
+        self._links.close()
+        self._close_network()
         log.info(_kv(event="stopped", role=self.role, served=self.served))
 
     # -- main loop ----------------------------------------------------------------
@@ -206,6 +272,9 @@ class PartyDaemon:
                     self._schedule()
                 elif self._to_leader:
                     self._flush_to_leader()
+                failed = self._links.failed()
+                if failed:
+                    self._relink(failed)
             except Exception:  # a bug must not take the party down; it is logged without data
                 log.exception(_kv(event="internal_error", role=self.role, kind=kind))
 

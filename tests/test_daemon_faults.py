@@ -502,11 +502,14 @@ def test_hung_party_fails_the_request_within_the_timeout(daemons, uav0):
     assert daemons.alive(2)
 
 
-@pytest.mark.xfail(strict=False, reason="known bug (issue 3): after a zenoh lease expiry and relink, the leader's run "
-                   "orders sometimes never reach the resumed party, which keeps receiving requests but joins no "
-                   "session; seen in fresh-clone CI runs started in the background, not in foreground runs")
 def test_resumed_party_serves_again(daemons, uav0):
-    """After the SIGSTOP/SIGCONT of the test above, the three daemons serve again."""
+    """After the SIGSTOP/SIGCONT of the test above, the three daemons serve again.
+
+    Regression (issue 3): after the lease-expiry relink the leader's run orders sometimes never
+    reached the resumed party (it kept receiving requests and joined no session): zenoh had left
+    the relinked leader -> party 2 direction dead (parties/link_check.py says how).  The resumed
+    party's link check finds that and reopens its zenoh session.
+    """
     uav0.wait_for_parties(30)
     deadline = time.monotonic() + 45
     while True:  # its links to the others may still be coming back up (lease expiry closed them)
