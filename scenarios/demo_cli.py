@@ -30,8 +30,8 @@ def demo_command(
                                           "starts the next at once).")] = 1.0,
     max_cycles: Annotated[int | None, typer.Option("--max-cycles", min=1, help="Stop each node after this many "
                                                    "cycles.")] = None,
-    max_wall: Annotated[float | None, typer.Option("--max-wall", min=1.0, help="Stop each mission after this "
-                                                   "many wall seconds.")] = None,
+    max_wall: Annotated[float, typer.Option("--max-wall", min=0.0, help="Stop each mission after this many wall "
+                                            "seconds (the UAVs land where they are); 0: no limit.")] = 1800.0,
     mission_duration: Annotated[float | None, typer.Option("--mission-duration", min=1.0, help="Mission seconds "
                                                            "after which the swarm returns home.")] = None,
     seed: Annotated[int, typer.Option("--seed", help="Seed of the first mission's gusts.")] = 0,
@@ -48,7 +48,7 @@ def demo_command(
     if source not in ("secure", "plaintext", "expert"):
         raise typer.BadParameter("--source must be secure, plaintext or expert")
     settings = DemoSettings(scenario=scenario, model_dir=model, source=source, period_s=period,
-                            max_cycles=max_cycles, max_wall_s=max_wall, mission_duration_s=mission_duration,
+                            max_cycles=max_cycles, max_wall_s=max_wall or None, mission_duration_s=mission_duration,
                             seed=seed, progress=progress)
     metrics = run_demo(settings, report, missions=missions, deployment_dir=deployment,
                        plaintext_check=plaintext_check, cpu_watts=cpu_watts, echo=typer.echo)
