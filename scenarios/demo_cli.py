@@ -70,19 +70,26 @@ def scale_command(
 ) -> None:
     """Fly the same mission per swarm size and plot latency and communication against the size."""
     from scenarios.demo import DemoSettings, run_demo
-    from scenarios.demo_report import plot_scaling
+    from scenarios.demo_report import TABLE2_HEAD, _table2_row, plot_scaling
 
-    rows = []
+    rows, table = [], []
     for n in [int(x) for x in sizes.split(",") if x.strip()]:
         settings = DemoSettings(scenario=f"urban-{n}", source=source, max_cycles=max_cycles, progress=progress)
         metrics = run_demo(settings, report / f"size-{n}", plaintext_check=False, echo=typer.echo)
         m = metrics["missions"][0]
         rows.append(_scale_row(n, m))
+        table.append(_table2_row(m))
         typer.echo(json.dumps(rows[-1]))
+        if m["run"]["ended"] in ("failed", "interrupted"):
+            break
     report.mkdir(parents=True, exist_ok=True)
     (report / "scaling.json").write_text(json.dumps(rows, indent=1))
     plot_scaling(rows, report / "scaling.png")
-    typer.echo(f"scaling: {report / 'scaling.json'}, {report / 'scaling.png'}")
+    (report / "report.md").write_text(
+        f"# Scaling: {source} commands, {max_cycles} decision cycles per UAV\n\n"
+        "Table II (per swarm size; definitions in scenarios/mission_metrics.py):\n\n"
+        + TABLE2_HEAD + "\n" + "\n".join(table) + "\n\n![scaling](scaling.png)\n")
+    typer.echo(f"scaling: {report / 'report.md'}, {report / 'scaling.json'}, {report / 'scaling.png'}")
 
 
 def _scale_row(n: int, m: dict) -> dict:
