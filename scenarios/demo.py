@@ -139,6 +139,11 @@ def prepare_deployment(work: Path, n_uavs: int, model_dir: Path) -> dict[str, Pa
     if not (keys / "ca.pem").exists():
         init_deployment(keys, n_uavs)
         create_mavlink_keys(keys, n_uavs)
+    missing = [i for i in range(n_uavs) if not (keys / f"uav-{i}" / "cert.pem").exists()
+               or not (keys / "mavlink" / f"uav-{i}.key").exists()]
+    if missing:
+        raise DemoError(f"deployment {work} has no keys for UAV(s) {missing}: give a new --deployment directory "
+                        f"(or none) for a swarm of {n_uavs}")
     shares = work / "shares"
     if not (shares / "manifest.json").exists():
         share_model(model_dir, shares)

@@ -50,8 +50,15 @@ def demo_command(
     settings = DemoSettings(scenario=scenario, model_dir=model, source=source, period_s=period,
                             max_cycles=max_cycles, max_wall_s=max_wall or None, mission_duration_s=mission_duration,
                             seed=seed, progress=progress)
-    metrics = run_demo(settings, report, missions=missions, deployment_dir=deployment,
-                       plaintext_check=plaintext_check, cpu_watts=cpu_watts, echo=typer.echo)
+    from scenarios.demo import DemoError
+    from scenarios.scenario import ScenarioError
+
+    try:
+        metrics = run_demo(settings, report, missions=missions, deployment_dir=deployment,
+                           plaintext_check=plaintext_check, cpu_watts=cpu_watts, echo=typer.echo)
+    except (DemoError, ScenarioError) as exc:
+        typer.echo(f"privswarm demo: {exc}", err=True)
+        raise typer.Exit(code=2) from exc
     ended = [m["run"]["ended"] for m in metrics["missions"]]
     typer.echo(f"report: {report / 'report.md'} (metrics: {report / 'metrics.json'})")
     if any(e in ("failed", "interrupted") for e in ended):
