@@ -246,9 +246,51 @@ def matmul(x: AShare, y: AShare, out_frac: int | None = None) -> AShare:
     if x.dim() < 2 or y.dim() < 2 or x.shape[-1] != y.shape[-2]:
         raise ShareError(f"cannot matmul shapes {tuple(x.shape)} and {tuple(y.shape)}")
     with x.party.label("matmul"):
-        z = x.a @ y.component_sum()
-        z += x.b @ y.a
+        z = ring_matmul(x.a, y.component_sum())
+        z += ring_matmul(x.b, y.a)
         return _finish_product(x.party, z, x.frac + y.frac, _default_out_frac(x, y, out_frac))
+
+
+LIMB_BITS = 16
+"""ring_matmul splits int64 operands into four 16-bit limbs held in float64: a limb product is
+below 2^32, so a sum of up to 2^20 of them is exact in float64's 53-bit mantissa."""
+_LIMB_MASK = (1 << LIMB_BITS) - 1
+_N_LIMBS = 64 // LIMB_BITS
+_MAX_LIMB_INNER = 1 << (53 - 2 * LIMB_BITS - 2)  # (s + 1) * K terms per sum, s + 1 <= 4
+
+LIMB_MATMUL_MIN_ROWS = 8
+LIMB_MATMUL_MIN_MACS = 1 << 20
+"""Below 8 output rows (e.g. one decode position) or 2^20 multiply-adds torch's int64 kernel is
+faster (the limb products are memory-bound or overhead-bound there); above, the limbs are 2-3x
+faster on this CPU (60 x 256 @ 256 x 768: 28 ms int64, ~10 ms in limbs, unloaded)."""
+
+
+def _limbs(t: torch.Tensor) -> list[torch.Tensor]:
+    return [((t >> (LIMB_BITS * i)) & _LIMB_MASK).to(torch.float64) for i in range(_N_LIMBS)]
+
+
+def ring_matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """a @ b mod 2^64 (int64, torch.matmul broadcasting), exactly.
+
+    With enough rows, as float64 BLAS products of 16-bit limbs: the product mod 2^64 is
+    sum over s < 4 of 2^(16 s) sum_(i + j = s) A_i B_j, and each shift's inner sum is one
+    matmul [A_0 .. A_s] @ [B_s; ..; B_0] (a slice of the reversed stack of B's limbs),
+    10 limb products in 4 calls, every partial sum an integer below 2^53.
+    """
+    k = a.shape[-1]
+    rows = a.numel() // max(k, 1)
+    if a.dim() < 2 or b.dim() < 2 or rows < LIMB_MATMUL_MIN_ROWS or k * _N_LIMBS > _MAX_LIMB_INNER \
+            or rows * k * b.shape[-1] < LIMB_MATMUL_MIN_MACS:
+        return a @ b
+    al = _limbs(a)
+    b_rev = torch.cat(_limbs(b)[::-1], dim=-2)  # [B_3; B_2; B_1; B_0]
+    out: torch.Tensor | None = None
+    for shift in range(_N_LIMBS):
+        part = torch.cat(al[: shift + 1], dim=-1) @ b_rev[..., (_N_LIMBS - 1 - shift) * k :, :]
+        term = part.to(RING_DTYPE) << (LIMB_BITS * shift)
+        out = term if out is None else out + term
+    assert out is not None
+    return out
 
 
 def _encode_public(value, frac: int) -> torch.Tensor:
@@ -272,7 +314,7 @@ def matmul_public(x: AShare, w: torch.Tensor, frac: int = FRAC_BITS) -> AShare:
     """x @ W for a public real matrix W (public-weights mode): local, then truncation."""
     k = _encode_public(w, frac)
     with x.party.label("matmul_public"):
-        return truncate(AShare(x.party, x.a @ k, x.b @ k, x.frac + frac), frac)
+        return truncate(AShare(x.party, ring_matmul(x.a, k), ring_matmul(x.b, k), x.frac + frac), frac)
 
 
 def matmul_public_left(w: torch.Tensor, x: AShare, frac: int = FRAC_BITS) -> AShare:

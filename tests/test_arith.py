@@ -538,3 +538,50 @@ def test_cost_public_ops_local_except_truncation():
         return lambda: (x + x, x - 1.0, -x, x * 3, x.sum(), x.reshape(10, 100))
 
     assert _cost(build) == [(0, 0)] * 3
+
+
+# -- batched truncations, limb matmul -------------------------------------------------------
+def test_truncate_many_gives_each_term_its_own_floor_in_one_protocol(gen):
+    a = torch.cat([torch.tensor(EDGE, dtype=torch.int64), random_int64((300,), gen) >> 2])
+    b = (random_int64((7, 5), gen) >> 2)
+    x = torch.randn(6, 3, dtype=torch.float64)
+    y = torch.randn(3, dtype=torch.float64)
+
+    def prog(party):
+        sa, sb = inp(party, 0, a, frac=20), inp(party, 1, b, frac=40)
+        xs, ys = inp(party, 2, x), inp(party, 0, y)
+        before = party.meter.snapshot().rounds
+        ta, tb = arith.truncate_many(party, [(sa.a, 20, 2), (sb.a, 40, 3)])
+        (prod,) = arith.mul_many([(xs, ys, F)])
+        rounds = party.meter.snapshot().rounds - before
+        return (ta.frac, tb.frac, prod.frac), io.reveal(ta), io.reveal(tb), io.reveal(prod), rounds
+
+    fracs, ta, tb, prod, rounds = run(prog)[0]
+    assert fracs == (2, 3, F)
+    assert rounds == 2 + 2
+    for got, vals, bits in ((ta, a, 18), (tb, b, 37)):
+        delta = got - (vals >> bits)
+        assert bool(((delta == 0) | (delta == 1)).all())
+    exact = enc_ints(x) * enc_ints(y)
+    assert_within_one_of_floor(prod, exact, F)
+
+
+def test_truncate_many_rejects_terms_that_keep_their_bits():
+    def prog(party):
+        x = inp(party, 0, torch.ones(2))
+        with pytest.raises(ShareError):
+            arith.truncate_many(party, [(x.a, F, F)])
+        return True
+
+    assert run0(prog)
+
+
+@pytest.mark.parametrize("sa,sb", [((60, 256), (256, 768)), ((2, 4, 60, 64), (2, 4, 64, 60)),
+                                   ((1, 3, 40, 2048), (2048, 32)), ((3, 5), (5, 2))])
+def test_ring_matmul_is_exact_mod_2_64(sa, sb, gen, monkeypatch):
+    monkeypatch.setattr(arith, "LIMB_MATMUL_MIN_ROWS", 1)  # the float64 limb path for every shape here
+    monkeypatch.setattr(arith, "LIMB_MATMUL_MIN_MACS", 0)
+    a, b = random_int64(sa, gen), random_int64(sb, gen)
+    a.view(-1)[0], b.view(-1)[0] = -(1 << 63), -(1 << 63)  # extremes of the ring
+    assert torch.equal(arith.ring_matmul(a, b), a @ b)
+    assert torch.equal(arith.ring_matmul(a, b.transpose(-1, -2).contiguous().transpose(-1, -2)), a @ b)
