@@ -381,6 +381,69 @@ def test_decision_loop_continue_refusal_kept_plan_and_lost_link_return(tmp_path)
     assert {"observe", "caption", "state", "cycle"} <= set(r["timings_ms"])
 
 
+def test_a_take_off_completed_while_the_model_thinks_still_reaches_the_mission(tmp_path):
+    """The take-off completes during the source call; the re-stated take-off is then refused in the air and the
+    vehicle told to hold.  The completion must still reach the mission (it was dropped with the replaced plan, and
+    a four-node plaintext run sat at 28 m in phase on_ground refusing its own take-off)."""
+    from uav_node.captioner import TelemetryCaptioner as Captioner
+    from uav_node.guard import MissionLimits, SafetyGuard
+    from uav_node.node import Executor, NodeConfig, UavNode
+
+    sc = parse_scenario(short_scenario())
+    node = UavNode(NodeConfig(scenario="urban-2", key_dir=tmp_path, source="expert"), 0)
+    node.scenario, node.mission = sc, Mission(sc, 0)
+    node.limits, node.captioner, node.guard = MissionLimits.from_scenario(sc), Captioner(), SafetyGuard()
+    node.client = _FakeVehicle((5.0, 38.0, 0.0))
+    node.executor = Executor(node.client, node.clock, node.snapshot)  # no thread: ticks by hand
+    takeoff = f"Take off to {c.fmt(ALT)} m altitude"
+
+    class Thinking(_Script):
+        def command(self, caption, state):
+            node.client.fly((5.0, 38.0, -(ALT - 0.3)), 4000)  # reached the altitude meanwhile
+            node.executor.tick()
+            return super().command(caption, state)
+
+    node.source = _Script([takeoff])
+    assert node.run_cycle()["decision"] == "approved"
+    node.client.fly((5.0, 38.0, -3.0), 2000)
+    node.source = Thinking([takeoff])
+    r = node.run_cycle()
+    assert r["phase"] == "on_ground" and r["decision"] == "refused" and r["refusal_reason"] == "wrong_flight_state"
+    node.source = _Script(["Hold position for 1 s"])
+    r = node.run_cycle()
+    assert r["completed"]["command"] == takeoff and r["phase"] == "formation_change", r
+
+
+def test_a_command_refused_for_low_battery_sends_the_uav_home(tmp_path):
+    """Below the return reserve a model that misses the low-battery rule (a four-node plaintext run: the formation
+    command at 26 %, refused every cycle, the UAV hovering) does not keep the UAV in the air: it goes home."""
+    from dataclasses import replace
+
+    from uav_node.captioner import TelemetryCaptioner as Captioner
+    from uav_node.guard import MissionLimits, SafetyGuard
+    from uav_node.node import Executor, NodeConfig, UavNode
+
+    sc = parse_scenario(short_scenario())
+    node = UavNode(NodeConfig(scenario="urban-2", key_dir=tmp_path, source="expert"), 0)
+    node.scenario, node.mission = sc, Mission(sc, 0)
+    node.limits, node.captioner, node.guard = MissionLimits.from_scenario(sc), Captioner(), SafetyGuard()
+    node.client = _FakeVehicle((5.0, 38.0, 0.0))
+    node.executor = Executor(node.client, node.clock, node.snapshot)
+    node.client.fly((5.0, 38.0, -ALT), 3000)
+    node.client.tel = replace(node.client.tel, battery_pct=26.0)
+    node.mission.command_completed(c.TakeOff(altitude_m=ALT))
+    form = "Form a line formation with 5 m spacing, heading 0 degrees"
+    node.source = _Script([form, form, "Return to home"])
+    r = node.run_cycle()
+    assert r["decision"] == "refused" and r["refusal_reason"] == "low_battery", r
+    assert r["failsafe"] == "low_battery_return" and r["mavlink"] == ["rtl:ACCEPTED"], r
+    assert node.mission.phase is Phase.RETURNING and node.client.calls[-1] == "rtl"
+    r = node.run_cycle()  # refused again: the return carries on (no hold)
+    assert r["failsafe"] == "low_battery_return" and r["kept"] == "Return to home" and r["mavlink"] == []
+    assert node.client.calls.count("hold") == 0
+    assert node.run_cycle()["decision"] == "continue"  # the model catches up
+
+
 def test_config_errors_name_the_field(tmp_path):
     def write(data) -> Path:
         p = tmp_path / "node.json"

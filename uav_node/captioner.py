@@ -41,8 +41,9 @@ Mapping Observation -> MissionState (`TelemetryCaptioner.state`):
   guard judges a MoveTo (`guard.zone_crossed`), with the waypoint (home) as the target; when the
   plan flies a formation, the formation's path: every member's slot offset added to the path
   of this member's reference point (its position less its offset), as the guard reroutes a
-  formation (`guard.formation_zone_crossed`), so the members agree to reroute together;
-  otherwise the nearest zone within NFZ_NEARBY_M of the path, off the path; otherwise none.
+  formation (`guard.formation_zone_crossed`), so the members agree to reroute together (a
+  member out of formation: its own path to its slot around the target); otherwise the nearest
+  zone within NFZ_NEARBY_M of the path, off the path; otherwise none.
   With a task in the plan (`MissionPlan.task`, a pending tasking event; not going home) the
   UAV's next path is to the task's point, which the guard plans around the zones itself: no
   zone is on the path then (else the
@@ -282,27 +283,30 @@ def path_goal(obs: Observation, phase: Phase, target: dict) -> np.ndarray:
     return goal
 
 
-def _zone_on_path(obs: Observation, phase: Phase, start: np.ndarray, target: dict) -> NoFlyZone | None:
-    """The zone the planned path enters first.  In formation: the formation's path (this member's reference point,
-    its position less its slot offset, to the target, flown by every member at its offset), so all members agree
-    to reroute together, as the guard reroutes a formation (`guard.formation_zone_crossed`)."""
+def _zone_on_path(obs: Observation, phase: Phase, start: np.ndarray, target: dict, intact: bool
+                  ) -> NoFlyZone | None:
+    """The zone the planned path enters first.  In an intact formation: the formation's path (this member's reference
+    point, its position less its slot offset, to the target, flown by every member at its offset), so all members
+    agree to reroute together, as the guard reroutes a formation (`guard.formation_zone_crossed`); a member out of
+    formation re-forms on its own: its own path to its slot."""
     goal = np.array([target["x"], target["y"], target["z"]])
-    if not in_formation(obs, phase):
-        return zone_crossed(obs.no_fly_zones, np.vstack([start, geo.leg(start, goal)]))
+    if not in_formation(obs, phase) or not intact:
+        own = path_goal(obs, phase, target)
+        return zone_crossed(obs.no_fly_zones, np.vstack([start, geo.leg(start, own)]))
     f, n = obs.plan.formation, obs.swarm_size
     off = geo.formation_slots(f, n)[obs.uav_id]
     ref = np.array([start[0] - off[0], start[1] - off[1], start[2]])
     return formation_zone_crossed(obs.no_fly_zones, np.vstack([ref, geo.leg(ref, goal)]), f, n)
 
 
-def _nfz(obs: Observation, pos: dict, target: dict, phase: Phase) -> dict | None:
+def _nfz(obs: Observation, pos: dict, target: dict, phase: Phase, intact: bool = True) -> dict | None:
     if not obs.no_fly_zones:
         return None
     start = np.array([pos["x"], pos["y"], pos["z"]])
     goal = path_goal(obs, phase, target)
     path = np.vstack([start, geo.leg(start, goal)])
     tasked = phase not in GOING_HOME and obs.plan.task is not None
-    crossed = None if tasked else _zone_on_path(obs, phase, start, target)
+    crossed = None if tasked else _zone_on_path(obs, phase, start, target, intact)
     if crossed is not None:
         return {"name": crossed.name, "on_path": True, "target": target}
     pts = geo.sample_polyline(path, 1.0)[:, :2]
@@ -346,7 +350,7 @@ def observation_state(obs: Observation) -> MissionState:
     target = planned_target(obs, phase, home)
     wind, wind_dir = _wind(obs)
     obstacle = _obstacle(obs)
-    nfz = _nfz(obs, pos, target, phase)
+    nfz = _nfz(obs, pos, target, phase, intact)
     data = {
         "uav_id": obs.uav_id, "swarm_size": obs.swarm_size, "position": pos, "home": home, "phase": phase.value,
         "mission_altitude_m": _r(plan.mission_altitude_m), "ceiling_m": _r(plan.ceiling_m),

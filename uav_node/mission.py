@@ -15,8 +15,8 @@ counts as done.  Phases (`scenarios.mission_state.Phase`):
     on_ground --take-off done--> formation_change --formed--> transit --arrived--> [survey --held-->]
         transit ... --last step done--> returning --over home--> at_home --landed--> (ended)
 
-- on_ground -> the first step: airborne within TAKEOFF_TOLERANCE_M of the mission altitude, or the
-  take-off command completed (whichever the node sees first).
+- on_ground -> the first step: airborne no lower than TAKEOFF_TOLERANCE_M under the mission altitude,
+  or the take-off command completed (whichever the node sees first).
 - formation_change is done when a SetFormation this UAV flew has completed (its slot reached) and
   the formation is intact (every known member within the captioner's tolerance of its slot, the
   slots laid out by `uav_node.geometry` around the leader, `captioner.formation_intact`).
@@ -321,7 +321,7 @@ class Mission:
             return out
         ph = self.phase
         if ph is Phase.ON_GROUND:
-            if v.airborne and abs(v.altitude_m - self.altitude_m) <= TAKEOFF_TOLERANCE_M:
+            if v.airborne and v.altitude_m >= self.altitude_m - TAKEOFF_TOLERANCE_M:  # an overshoot is up too
                 out.append(self._enter_step(0, "take-off done"))
         elif ph in (Phase.FORMATION_CHANGE, Phase.TRANSIT, Phase.SURVEY):
             if self.duration_s is not None and self.mission_time >= self.duration_s:

@@ -276,6 +276,10 @@ class Executor:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.errors = 0
+        # A plan that completed while the cycle waited for its command, replaced (by a hold on a refusal, or a new
+        # plan) before take_completed() told the mission: kept for the next take_completed().  Lost, a take-off
+        # completed that way left the mission on the ground, refusing the re-stated take-off in the air for ever.
+        self._finished: Execution | None = None
 
     def start_thread(self) -> None:
         self._thread = threading.Thread(target=self._run, name="executor", daemon=True)
@@ -326,7 +330,7 @@ class Executor:
     def hold(self, airborne: bool, cycle: int) -> list[str]:
         """A refusal (or no command): stop whatever is flown and hold, if airborne."""
         with self._lock:
-            self.active = None
+            self._replace(None)
             if not airborne:
                 return []
             ex = Execution(cycle, "", None, self.clock())
@@ -353,9 +357,9 @@ class Executor:
                                lambda: self.client.goto(w.x, w.y, w.z, speed=self._speed(w.speed_ms)))
                     ex.reported = True  # the leg carries on as the active execution
                     return ex
-                self.active = ex
+                self._replace(ex)
                 return ex
-            self.active = ex
+            self._replace(ex)
             if a is Action.TAKEOFF:
                 if not v.armed and not self._call(ex, "arm", self.client.arm):
                     return ex
@@ -391,14 +395,23 @@ class Executor:
                 ex.failed = f"unknown action {a}"
             return ex
 
+    def _replace(self, ex: Execution | None) -> None:
+        cur = self.active
+        if cur is not None and cur.complete and not cur.reported and cur.plan is not None:
+            self._finished = cur
+        self.active = ex
+
     def take_completed(self) -> Execution | None:
-        """The active execution if it has completed and the mission was not told yet."""
+        """The active execution if it has completed and the mission was not told yet (or one replaced since)."""
         with self._lock:
             ex = self.active
             if ex is not None and ex.complete and not ex.reported:
                 ex.reported = True
                 return ex
-            return None
+            ex, self._finished = self._finished, None
+            if ex is not None:
+                ex.reported = True
+            return ex
 
     # -- the sequencing thread
     def tick(self) -> None:
@@ -662,7 +675,7 @@ class UavNode:
         from uav_node.captioner import ObservationError, observation_state
         from uav_node.command_source import SourceError
         from uav_node.geometry import FormationLayout
-        from uav_node.guard import Plan
+        from uav_node.guard import Plan, Reason
 
         self.cycle += 1
         timings: dict[str, float] = {}
@@ -783,12 +796,39 @@ class UavNode:
                     rec.setdefault("mission_notes", []).append(n)
                     log.info("uav-%d cycle %d: %s", self.uav_id, self.cycle, n)
             else:
-                rec.update(decision="refused", refusal_reason=verdict.reason.value, refusal_detail=verdict.detail,
-                           mavlink=self.executor.hold(v.airborne, self.cycle))
+                rec.update(decision="refused", refusal_reason=verdict.reason.value, refusal_detail=verdict.detail)
+                if verdict.reason is Reason.LOW_BATTERY and v.airborne:
+                    self._low_battery_return(v, peers, obs, rec)
+                else:
+                    rec["mavlink"] = self.executor.hold(v.airborne, self.cycle)
                 timings["mavlink_send"] = (time.perf_counter() - t) * 1e3
         timings["cycle"] = (time.perf_counter() - t_cycle) * 1e3
         rec["timings_ms"] = {k: _r(x) for k, x in timings.items()}
         return rec
+
+    def _low_battery_return(self, v, peers, obs, rec: dict) -> None:
+        """A command refused below the return reserve: the vehicle goes home on its own, through the guard (PX4's
+        battery failsafe, COM_LOW_BAT_ACT = Return at BAT_LOW_THR); a model that keeps missing the low-battery rule
+        would otherwise hold the UAV in the air until the pack is flat."""
+        from uav_node import commands as cmds
+        from uav_node.guard import Plan
+
+        home = cmds.ReturnToHome()
+        text = cmds.render(home)
+        going = self.executor.continuing(text)
+        if going is not None:  # already on its way home: carry on
+            rec.update(failsafe="low_battery_return", kept=text, mavlink=[])
+            return
+        verdict = self.guard.check(home, self._guard_context(v, peers, obs))
+        if not isinstance(verdict, Plan):
+            rec.update(failsafe="low_battery_hold", failsafe_refusal=verdict.reason.value,
+                       mavlink=self.executor.hold(v.airborne, self.cycle))
+            return
+        ex = self.executor.execute(verdict, text, self.cycle, v)
+        rec.update(failsafe="low_battery_return", action=verdict.action.value, mavlink=ex.results,
+                   mavlink_failed=ex.failed)
+        for note in (self.mission.command_started(home, v.airborne) if ex.failed is None else []):
+            rec.setdefault("mission_notes", []).append(note)
 
     # -- the loop
     def run(self) -> int:
