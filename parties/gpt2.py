@@ -144,8 +144,8 @@ class SecureGPT2:
                     v = cat([cache.values[i], v], dim=2)
                 cache.keys[i], cache.values[i] = k.contiguous(), v.contiguous()
             scores, temperature = _scores(q, k, s.head_dim)
-            probs = nonlinear.softmax(scores, mask=mask, temperature=temperature)
-            ctx = arith.matmul(probs, v).permute(0, 2, 1, 3).reshape(bsz, t, d)
+            ctx = nonlinear.attention(scores, v, mask=mask, temperature=temperature)  # softmax(scores) @ v
+            ctx = ctx.permute(0, 2, 1, 3).reshape(bsz, t, d)
             return _linear(ctx, self.w(p + "c_proj.weight"), self.w(p + "c_proj.bias"))
 
     def _mlp(self, i: int, x: AShare) -> AShare:

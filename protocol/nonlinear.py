@@ -12,7 +12,7 @@ import math
 import torch
 
 from protocol import approx
-from protocol.arith import mul, mul_many, mul_public, product_additive, truncate, truncate_many
+from protocol.arith import mul, mul_many, mul_public, product_additive, ring_matmul, truncate, truncate_many
 from protocol.boolean import b2a, bit_mul, msb
 from protocol.compare import maximum
 from protocol.parallel import run_parallel
@@ -33,6 +33,11 @@ SOFTMAX_NUMERATOR_FRAC = 30
 """Fractional bits of e * s in softmax (exp values in [0, 1] times the reciprocal's power-of-two
 scale <= 1): 12 bits more than the output, so multiplying by the 20-bit mantissa last keeps the
 probabilities exact to an ulp; e * s * y < 2 stays far below 2^62 at 30 + 20 bits."""
+
+ATTENTION_CONTEXT_FRAC = FRAC_BITS + 6
+"""Fractional bits of (e s) @ v in `attention` before the multiplication by the 20-bit reciprocal
+mantissa: 6 bits over the output's; |(e s) @ v| <= max |v| < 2^13 keeps the product with the
+mantissa (< 2^1 at 20 bits) below 2^(24 + 13 + 21) = 2^58."""
 
 LAYERNORM_SCALED_FRAC = FRAC_BITS + 8
 """Fractional bits of (x - mean) * gamma * s in LayerNorm before the last multiplication by the
@@ -277,33 +282,87 @@ def softmax(x: AShare, dim: int = -1, mask: torch.Tensor | None = None, temperat
 
     A power-of-two temperature is a truncation of x (2 rounds, exact to an ulp) rather
     than a multiplication by 1/T; the exp values are scaled by the reciprocal's power of
-    two in the same round as the mantissa's normalisation, so one multiplication by the
-    reciprocal mantissa finishes the probabilities.
+    two, and the reciprocal's initial guess is formed, in the same round as the mantissa's
+    normalisation, so one multiplication by the reciprocal mantissa finishes the probabilities.
     """
     party = x.party
     with party.label("softmax"):
-        if dim not in (-1, x.dim() - 1):
+        moved = dim not in (-1, x.dim() - 1)
+        if moved:
             x = x.transpose(dim, -1)
-        if temperature != 1.0:
-            x = _scale_by(x, 1.0 / temperature)
-        if mask is not None:
-            keep = torch.broadcast_to(mask, x.shape).to(RING_DTYPE)
-            x = x.mul_int(keep).add_public_ring((1 - keep) * int(encode(-1e4, x.frac)))
-        z = x - maximum(x, dim=-1, keepdim=True)
-        e = exp(z)
-        if mask is not None:
-            e = e.mul_int(keep)
-        total = e.sum(-1, keepdim=True)
-        with party.label("reciprocal"):
-            factor, onehot = _normalize_factor(total)
-            s, _ = _reciprocal_scale(onehot, total.frac)
-            m, es = mul_many([(total, factor, approx.NEWTON_FRAC),
-                              (e, s.broadcast_to(e.shape), SOFTMAX_NUMERATOR_FRAC)])
-            y = _reciprocal_mantissa(m)
+        es, y, _ = _softmax_parts(x, mask, temperature, None)
         p = mul(es, y.broadcast_to(es.shape), out_frac=x.frac)
-        if dim not in (-1, x.dim() - 1):
-            p = p.transpose(dim, -1)
-        return p
+        return p.transpose(dim, -1) if moved else p
+
+
+def attention(scores: AShare, v: AShare, mask: torch.Tensor | None = None, temperature: float = 1.0) -> AShare:
+    """softmax(scores / T) @ v over the last axis of scores (..., Tq, Tk) and v (..., Tk, d).
+
+    The same softmax, but the reciprocal mantissa y (one per query row) is applied after the
+    product: (e s) @ v is computed in the rounds of the reciprocal's Newton steps, then one
+    multiplication by y gives the context, so the probabilities are never materialised
+    (2 rounds fewer than softmax then matmul).  Valid while |v| < 2^13.
+    """
+    party = scores.party
+    with party.label("softmax"):
+        _, y, esv = _softmax_parts(scores, mask, temperature, v)
+        assert esv is not None
+        return mul(esv, y.broadcast_to(esv.shape), out_frac=v.frac)
+
+
+def _additive_plus_public(party, z: torch.Tensor, ring_value: int) -> torch.Tensor:
+    """This party's 3-of-3 additive part of (value + public ring_value): party 0 adds it."""
+    return z + ring_value if party.index == 0 else z
+
+
+def _softmax_parts(x: AShare, mask: torch.Tensor | None, temperature: float,
+                   v: AShare | None) -> tuple[AShare, AShare, AShare | None]:
+    """(e s, y, (e s) @ v or None): softmax over the last axis = (e s) * y with e the masked exp
+    values, s the reciprocal's power of two and y its mantissa (20 bits, one per row).
+
+    The reciprocal of the sum, inlined: after the normalisation's one-hot, one multiplication
+    round gives m, y0 = a + b m (as sum * (b factor), the public b folded into the one-hot's
+    weights) and e s; the next gives e0 = 1 - m y0 (and (e s) @ v); then the Newton steps
+    y_(n+1) = y_n (1 + e_n), e_(n+1) = e_n^2 as in `reciprocal`.
+    """
+    party = x.party
+    nf = approx.NEWTON_FRAC
+    if temperature != 1.0:
+        x = _scale_by(x, 1.0 / temperature)
+    if mask is not None:
+        keep = torch.broadcast_to(mask, x.shape).to(RING_DTYPE)
+        x = x.mul_int(keep).add_public_ring((1 - keep) * int(encode(-1e4, x.frac)))
+    z = x - maximum(x, dim=-1, keepdim=True)
+    e = exp(z)
+    if mask is not None:
+        e = e.mul_int(keep)
+    total = e.sum(-1, keepdim=True)
+    f = total.frac
+    with party.label("reciprocal"):
+        factor, onehot = _normalize_factor(total)
+        a, b = approx.RECIPROCAL_INIT
+        scale = 58 - f  # as _normalize_factor: total * factor = m at 58 bits
+        factor_b = _weighted_onehot(onehot, [round(b * (1 << (scale + f - k - 1))) for k in range(approx.NORM_BITS)],
+                                    scale)
+        s, _ = _reciprocal_scale(onehot, f)
+        m, y, es = mul_many([(total, factor, nf), (total, factor_b, nf),
+                             (e, s.broadcast_to(e.shape), SOFTMAX_NUMERATOR_FRAC)])
+        y = y + a
+        one_minus = _additive_plus_public(party, -product_additive(m, y), 1 << (2 * nf))  # 1 - m y0 at 2 nf bits
+        terms = [(one_minus, 2 * nf, nf)]
+        if v is not None:
+            esv_z = ring_matmul(es.a, v.component_sum()) + ring_matmul(es.b, v.a)
+            terms.append((esv_z, es.frac + v.frac, ATTENTION_CONTEXT_FRAC))
+        out = truncate_many(party, terms)
+        err = out[0]
+        steps = approx.RECIPROCAL_NEWTON_STEPS
+        for step in range(steps):
+            one_plus = err + 1.0
+            if step == steps - 1:
+                y = mul(y, one_plus, out_frac=20)
+            else:
+                y, err = mul_many([(y, one_plus, nf), (err, err, nf)])
+    return es, y, (out[1] if v is not None else None)
 
 
 def _scale_by(x: AShare, value: float) -> AShare:
@@ -359,4 +418,4 @@ def layernorm(
         return out
 
 
-__all__ = ["exp", "reciprocal", "rsqrt", "gelu", "softmax", "layernorm", "FRAC_BITS"]
+__all__ = ["exp", "reciprocal", "rsqrt", "gelu", "softmax", "attention", "layernorm", "FRAC_BITS"]

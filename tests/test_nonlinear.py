@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from protocol import approx, io, nonlinear
+from protocol import approx, arith, io, nonlinear
 from protocol.ring import FRAC_BITS, decode, encode
 from protocol.runner import run_local
 
@@ -142,3 +142,26 @@ def test_layernorm_relative_error_with_secret_and_public_affine():
     for got in (secret, public):
         rel = (got - ref).abs() / ref.abs().clamp(min=0.1)
         assert float(rel.max()) <= 1e-2
+
+
+def test_attention_equals_softmax_times_values_in_fewer_rounds():
+    torch.manual_seed(12)
+    scores = torch.randn(2, 3, 4, 40, dtype=torch.float64) * 20
+    values = torch.randn(2, 3, 40, 16, dtype=torch.float64) * 3
+    mask = torch.tril(torch.ones(4, 40, dtype=torch.bool), diagonal=36)[None, None]
+
+    def prog(p):
+        s = io.share_from_party(p, 0, scores, scores.shape)
+        v = io.share_from_party(p, 1, values, values.shape)
+        before = p.meter.snapshot().rounds
+        fused = nonlinear.attention(s, v, mask=mask, temperature=8.0)
+        middle = p.meter.snapshot().rounds
+        plain = arith.matmul(nonlinear.softmax(s, mask=mask, temperature=8.0), v)
+        after = p.meter.snapshot().rounds
+        return decode(io.reveal(fused)), decode(io.reveal(plain)), middle - before, after - middle
+
+    fused, plain, fused_rounds, plain_rounds = run_local(prog)[0]
+    ref = torch.softmax((_fixed(scores) / 8.0).masked_fill(~mask, -1e4), -1) @ _fixed(values)
+    assert float((fused - ref).abs().max()) <= 1e-3
+    assert float((fused - ref).abs().max()) <= float((plain - ref).abs().max()) + 4 * ULP
+    assert fused_rounds == plain_rounds - 2
