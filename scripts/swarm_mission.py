@@ -150,6 +150,7 @@ def summarise(root: Path, n: int, wall_s: float) -> dict:
             "end_reason": end.get("reason"), "exit_code": end.get("exit_code"),
             "mission_end": mission.get("end_reason"), "reached": mission.get("reached"),
             "steps": mission.get("steps"), "events": events, "phases": phases,
+            "yields": end.get("yields"), "yield_cycles": sum(1 for r in cycles if r.get("yielding_to") is not None),
             "min_battery_pct": min((r["battery_pct"] for r in cycles if "battery_pct" in r), default=None),
             "last_position": last.get("position"),
         })

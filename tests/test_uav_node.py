@@ -444,6 +444,57 @@ def test_a_command_refused_for_low_battery_sends_the_uav_home(tmp_path):
     assert node.run_cycle()["decision"] == "continue"  # the model catches up
 
 
+def test_in_flight_a_uav_stops_for_one_ahead_and_head_on_the_higher_index_gives_way():
+    """The right of way while a plan is flown (node.YIELD_RADIUS_M): stop for a UAV ahead on the leg, carry on once
+    it is clear; one behind or beside is no reason; head-on only the higher index stops."""
+    from types import SimpleNamespace
+
+    from uav_node.guard import Action, Plan, Waypoint
+    from uav_node.node import YIELD_RADIUS_M, Executor
+
+    here = {"pos": (10.0, 10.0, -25.0)}
+    peers: dict = {}
+    vehicle = _FakeVehicle((10.0, 10.0, -25.0))
+
+    def snap():
+        return VehicleSnapshot(1.0, here["pos"], (0.0, 0.0, 0.0), 0.0, 90.0, True, False, {})
+
+    def executor(index):
+        ex = Executor(vehicle, lambda: 1.0, snap, peers=lambda: dict(peers), index=index)
+        plan = Plan(c.MoveTo(x=40, y=10, z=-25, speed_ms=5), Action.GOTO, (Waypoint(40.0, 10.0, -25.0, 5.0),))
+        ex.execute(plan, "Move to position (40, 10, -25) at 5 m/s", 1, snap())
+        return ex
+
+    def peer(x, y, vx=0.0):
+        return SimpleNamespace(position=(x, y, -25.0), velocity=(vx, 0.0, 0.0))
+
+    ex = executor(1)
+    peers[0] = peer(10.0 + YIELD_RADIUS_M - 1, 10.0)  # the leader, hovering 4 m ahead
+    vehicle.calls.clear()
+    ex.tick()
+    assert ex.active.yielding_to == 0 and vehicle.calls == ["hold"] and ex.yields == 1
+    ex.tick()
+    assert vehicle.calls == ["hold"]  # still stopped, not re-sent
+    peers[0] = peer(10.0 + YIELD_RADIUS_M + 1, 10.0)  # moved on
+    ex.tick()
+    assert ex.active.yielding_to is None and vehicle.calls == ["hold", "goto"] and not ex.active.failed
+    for p in (peer(7.0, 10.0), peer(11.0, 14.0)):  # behind, beside (76 degrees off the way)
+        peers[0] = p
+        ex.tick()
+        assert ex.active.yielding_to is None
+    head_on = peer(13.0, 10.0, vx=-2.0)
+    peers.clear()
+    peers[2] = head_on
+    low = executor(0)
+    low.tick()
+    assert low.active.yielding_to is None  # UAV 0 has the right of way over UAV 2
+    peers.clear()
+    peers[0] = head_on
+    high = executor(2)
+    high.tick()
+    assert high.active.yielding_to == 0
+
+
 def test_config_errors_name_the_field(tmp_path):
     def write(data) -> Path:
         p = tmp_path / "node.json"

@@ -63,6 +63,15 @@ TAKEOFF_DONE_M = 0.5  # uav_node.mission.TAKEOFF_TOLERANCE_M
 EXECUTOR_HZ = 10.0  # waypoint sequencing rate: the LOCAL_POSITION_NED rate
 LINK_WINDOW = 10  # link quality = share of the last LINK_WINDOW source calls that returned
 STARTUP_TIMEOUT_S = 30.0
+# Right of way in flight (the guard judges a plan once, against where the others are then; formation members fly
+# their own paths, not synchronised): a UAV flying a leg stops while another is ahead of it (within YIELD_CONE_DEG
+# of its way) closer than YIELD_RADIUS_M, and carries on once it is clear.  Head-on (the other coming towards it
+# faster than YIELD_HEAD_ON_MS), only the higher index stops.  A four-node urban-4 run had a follower overtake its
+# leader in a formation reroute (the leader started late) and collide.
+YIELD_RADIUS_M = 5.0  # 2.5 x the guard's MIN_SEPARATION_M: from 5 m/s an X2 stops in ~2 m, plus a 4 Hz beacon's age
+YIELD_CONE_DEG = 60.0  # wider than a formation neighbour's bearing when passing abreast would not be
+YIELD_HEAD_ON_MS = 0.3  # slower than this the other is hovering, not coming
+YIELD_TIMEOUT_S = 10.0  # stopped this long for the same UAV: the plan fails and the next cycle judges anew
 
 
 # ------------------------------------------------------------------------------------------------
@@ -255,6 +264,8 @@ class Execution:
     orbit_started: float | None = None
     reported: bool = False
     results: list[str] = field(default_factory=list)
+    yielding_to: int | None = None  # stopped on a leg for this UAV (see YIELD_RADIUS_M)
+    yield_since: float | None = None
 
 
 def _dist(a, b) -> float:
@@ -268,8 +279,11 @@ def _xy_close(a, b, tol: float = 0.5) -> bool:
 class Executor:
     """Flies approved plans over MAVLink; a thread sequences the waypoints and notices completion."""
 
-    def __init__(self, client, clock: Callable[[], float], snapshot: Callable[[], Any]) -> None:
+    def __init__(self, client, clock: Callable[[], float], snapshot: Callable[[], Any],
+                 peers: Callable[[], dict] | None = None, index: int = 0) -> None:
         self.client, self.clock, self.snapshot = client, clock, snapshot
+        self.peers, self.index = peers, index  # the swarm's beacons (uav_node.swarm_link) and this UAV's index
+        self.yields = 0
         self.active: Execution | None = None
         self.speed_cap: float | None = None  # from an approved ReduceSpeed: caps every later leg
         self._lock = threading.RLock()
@@ -413,6 +427,46 @@ class Executor:
                 ex.reported = True
             return ex
 
+    def _blocker(self, ex: Execution, v) -> int | None:
+        """The UAV this one must stop for on its current leg (see YIELD_RADIUS_M), or None."""
+        if self.peers is None:
+            return None
+        w = ex.plan.waypoints[ex.index]
+        p = np.asarray(v.position, dtype=float)
+        d = np.array([w.x, w.y, w.z]) - p
+        if float(np.linalg.norm(d)) < PASS_TOLERANCE_M:
+            return None
+        way = d / np.linalg.norm(d)
+        for k, peer in sorted(self.peers().items()):
+            rel = np.asarray(peer.position, dtype=float) - p
+            dist = float(np.linalg.norm(rel))
+            if k == self.index or dist > YIELD_RADIUS_M or dist < 1e-6:
+                continue
+            if float(rel @ way) / dist < math.cos(math.radians(YIELD_CONE_DEG)):
+                continue  # behind or beside
+            towards = float(np.asarray(peer.velocity, dtype=float) @ (-rel / dist))
+            if towards > YIELD_HEAD_ON_MS and self.index < k:
+                continue  # head-on: the higher index stops
+            return k
+        return None
+
+    def _give_way(self, ex: Execution, v) -> bool:
+        """Stop for a UAV ahead, or resume the leg once clear; True while stopped."""
+        k = self._blocker(ex, v)
+        if k is not None:
+            if ex.yielding_to != k:
+                if ex.yielding_to is None:
+                    self.yields += 1
+                    self._call(ex, f"yield[{k}]", self.client.hold)
+                ex.yielding_to, ex.yield_since = k, v.t
+            elif v.t - ex.yield_since >= YIELD_TIMEOUT_S:
+                ex.failed = f"stopped {YIELD_TIMEOUT_S:g} s for UAV {k} ahead"
+            return True
+        if ex.yielding_to is not None:
+            ex.yielding_to = ex.yield_since = None
+            self._goto(ex, ex.index)  # clear: carry on with the leg
+        return False
+
     # -- the sequencing thread
     def tick(self) -> None:
         with self._lock:
@@ -433,6 +487,8 @@ class Executor:
                 if not v.landed and abs(v.altitude_m + wps[0].z) <= TAKEOFF_DONE_M:
                     done()
             elif ex.stage == "legs":
+                if self._give_way(ex, v):
+                    return
                 w = wps[ex.index]
                 last = ex.index >= ex.last_leg
                 if _dist(p, (w.x, w.y, w.z)) <= (ARRIVE_TOLERANCE_M if last else PASS_TOLERANCE_M):
@@ -617,7 +673,8 @@ class UavNode:
                                    key_dir=None if s.insecure else Path(cfg.key_dir), insecure=s.insecure,
                                    rate_hz=s.rate_hz).start()
         self.source = self._build_source()
-        self.executor = Executor(self.client, self.clock, self.snapshot)
+        peers = (lambda: self.swarm.peer_states()) if self.swarm is not None else None
+        self.executor = Executor(self.client, self.clock, self.snapshot, peers=peers, index=self.uav_id)
         self.executor.start_thread()
 
     # -- one cycle
@@ -777,7 +834,8 @@ class UavNode:
                    command_kind=None if cmd is None else cmd.kind)
         going = self.executor.continuing(result.text) if cmd is not None else None
         if going is not None:
-            rec.update(decision="continue", since_cycle=going.cycle, stage=going.stage, waypoint=going.index)
+            rec.update(decision="continue", since_cycle=going.cycle, stage=going.stage, waypoint=going.index,
+                       yielding_to=going.yielding_to)
         else:
             t = time.perf_counter()
             verdict = self.guard.check(parse_error if cmd is None else cmd, self._guard_context(v, peers, obs))
@@ -894,6 +952,7 @@ class UavNode:
             self.write({"type": "end", "uav": self.uav_id, "t_wall": _r(time.time()), "cycles": self.cycle,
                         "reason": self.stop_reason, "exit_code": code, "on_shutdown": shutdown_results,
                         "guard": guard, "mission": self.mission.status() if hasattr(self, "mission") else None,
+                        "yields": self.executor.yields if self.executor is not None else 0,
                         **stats})
             self._records.close()
         log.info("uav-%d: stopped (%s)", self.uav_id, self.stop_reason)
