@@ -18,7 +18,7 @@ from command_model.cli import eval_command, train_app
 from privswarm import __version__
 from scenarios.bench_sim import bench_sim
 from scenarios.dataset_cli import app as dataset_app
-from scenarios.demo_cli import demo_command, scale_command
+from scenarios.demo_cli import demo_command, report_command, scale_command
 
 app = typer.Typer(
     name="privswarm",
@@ -50,6 +50,7 @@ app.add_typer(train_app, name="train")
 app.command("eval")(eval_command)
 app.command("demo")(demo_command)
 app.command("scale")(scale_command)
+app.command("report")(report_command)
 
 
 def _version_callback(value: bool) -> None:

@@ -423,3 +423,25 @@ def run_demo(settings: DemoSettings, report_dir: Path, missions: int = 1, deploy
                               cpu_watts=CPU_WATTS_PER_CORE if cpu_watts is None else cpu_watts)
     write_report(report_dir, metrics)
     return metrics
+
+
+def rebuild_report(report_dir: Path, plaintext_check: bool = True, cpu_watts: float | None = None) -> dict:
+    """Recompute metrics and report from the mission run directories a demo left in `report_dir`."""
+    from scenarios.demo_report import write_report
+    from scenarios.mission_metrics import CPU_WATTS_PER_CORE, mission_metrics
+
+    report_dir = Path(report_dir)
+    runs = []
+    for path in sorted(report_dir.glob("mission*/run.json")):
+        d = json.loads(path.read_text())
+        runs.append(MissionRun(Path(d["run_dir"]), d["scenario"], d["n_uavs"], d["seed"], d["wall_s"], d["ended"],
+                               d["message"], d["processes"]))
+    if not runs:
+        raise DemoError(f"no mission run (mission*/run.json) in {report_dir}")
+    previous = json.loads((report_dir / "metrics.json").read_text()) if (report_dir / "metrics.json").exists() else {}
+    settings = DemoSettings(scenario=runs[0].scenario, source=previous.get("source", "secure"),
+                            period_s=previous.get("period_s", 1.0))
+    metrics = mission_metrics(runs, settings, plaintext_check=plaintext_check,
+                              cpu_watts=CPU_WATTS_PER_CORE if cpu_watts is None else cpu_watts)
+    write_report(report_dir, metrics)
+    return metrics

@@ -109,3 +109,21 @@ def _scale_row(n: int, m: dict) -> dict:
             "batch_size_median": m["batch_size"].get("median"),
             "party_bytes_per_command": party_bytes / max(1, m["cycles"]),
             "party_bytes_total": party_bytes, "wall_s": m["run"]["wall_s"]}
+
+
+def report_command(
+    report: Annotated[Path, typer.Argument(help="A report directory written by privswarm demo.", file_okay=False)],
+    plaintext_check: Annotated[bool, typer.Option("--plaintext-check/--no-plaintext-check", help="Re-run the "
+                                                  "plaintext model on every secure cycle's caption.")] = True,
+    cpu_watts: Annotated[float, typer.Option("--cpu-watts", min=0.0, help="Watts per busy core for the compute "
+                                             "energy estimate.")] = CPU_WATTS_PER_CORE,
+) -> None:
+    """Recompute a demo's metrics and report from its run directories (logs, records, trace)."""
+    from scenarios.demo import DemoError, rebuild_report
+
+    try:
+        rebuild_report(report, plaintext_check=plaintext_check, cpu_watts=cpu_watts)
+    except DemoError as exc:
+        typer.echo(f"privswarm report: {exc}", err=True)
+        raise typer.Exit(code=2) from exc
+    typer.echo(f"report: {report / 'report.md'} (metrics: {report / 'metrics.json'})")

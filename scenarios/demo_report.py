@@ -71,7 +71,7 @@ def plot_trajectories(run_dir: Path, scenario, out: Path) -> None:
     plt.close(fig)
 
 
-def plot_formation(run_dir: Path, spacing: float, out: Path) -> None:
+def plot_formation(run_dir: Path, spacing: float | None, out: Path) -> None:
     plt = _plt()
     trace = [s for s in _jsonl(run_dir / "trace.jsonl") if s.get("type") == "sample"]
     fig, ax = plt.subplots(figsize=(9, 3.5))
@@ -87,7 +87,8 @@ def plot_formation(run_dir: Path, spacing: float, out: Path) -> None:
             nn[landed] = np.nan
             for u in range(pos.shape[1]):
                 ax.plot(t, nn[:, u], lw=1, label=f"uav-{u}")
-    ax.axhline(spacing, color="k", ls="--", lw=0.8, label=f"formation spacing {spacing:g} m")
+    if spacing is not None:
+        ax.axhline(spacing, color="k", ls="--", lw=0.8, label=f"formation spacing {spacing:g} m")
     ax.set_xlabel("simulated time (s)")
     ax.set_ylabel("nearest UAV (m)")
     ax.set_title("Formation spacing: each airborne UAV's distance to its nearest neighbour")
@@ -203,7 +204,9 @@ def write_report(report_dir: Path, metrics: dict) -> Path:
         if m["cycles"] or (run_dir / "trace.jsonl").exists():
             prefix = f"mission-{k}-" if len(metrics["missions"]) > 1 else ""
             plot_trajectories(run_dir, scenario, report_dir / f"{prefix}{PLOTS[0]}")
-            plot_formation(run_dir, float(scenario.mission.formation.spacing), report_dir / f"{prefix}{PLOTS[1]}")
+            formation = scenario.mission.formation
+            plot_formation(run_dir, None if formation is None else float(formation.spacing),
+                           report_dir / f"{prefix}{PLOTS[1]}")
             plot_latency(m["cycle_rows"], report_dir / f"{prefix}{PLOTS[2]}")
             plot_communication(m, report_dir / f"{prefix}{PLOTS[3]}")
             plots = [f"{prefix}{p}" for p in PLOTS]
@@ -219,7 +222,7 @@ def write_report(report_dir: Path, metrics: dict) -> Path:
                   f"| obstacle encounters avoided | {m['obstacles']['avoided']} of {m['obstacles']['encounters']} |",
                   f"| trajectory error mean / p95 | {_fmt(tr.get('mean'), 2)} / {_fmt(tr.get('p95'), 2)} m |",
                   f"| formation spacing error (mean abs) / std | {_fmt(fm['spacing_error_mean_abs_m'], 2)} / "
-                  f"{_fmt(fm['spacing_std_m'], 2)} m ({fm['samples']} samples) |",
+                  f"{_fmt(fm['spacing_std_m'], 2)} m ({fm['pair_samples']} pair samples) |",
                   f"| minimum separation | {_fmt(fm['min_separation_m'], 2)} m |",
                   f"| command validity / agreement with expert | {_fmt(m['command_validity'], 3)} / "
                   f"{_fmt(m['agreement_with_expert'], 3)} |",

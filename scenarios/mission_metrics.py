@@ -18,8 +18,9 @@ Definitions (also in the report):
 - trajectory error: the distance from each trace sample of an airborne UAV to the polyline the
   guard approved (from the position at approval through the plan's waypoints; a refused command's
   plan is holding the position where it was refused), while that plan is the latest decision;
-- formation spacing: each UAV's nearest-neighbour distance while every UAV flies a formation phase
-  (transit, formation change), against the scenario's spacing;
+- formation spacing error: while every UAV flies a mission leg in formation (phase transit), for each pair
+  of members their horizontal distance minus the distance between their slots in the formation in force
+  (the scenario's, then the last approved SetFormation); mean, std and variance over pairs and samples;
 - obstacle encounter: an airborne UAV within ENCOUNTER_RADIUS_M of a building box or a moving
   obstacle; avoided if the UAV had no contact with that obstacle during the encounter;
 - energy: rotor + avionics energy drawn from each battery (the simulator's power model,
@@ -43,7 +44,7 @@ CPU_WATTS_PER_CORE = 15.0
 """Estimated power of one busy server core (W): a 2-socket Xeon at ~200-250 W TDP over 16-28 cores is
 ~8-15 W/core; the upper end, so compute energy is not understated.  An estimate, not a measurement:
 this VM exposes no RAPL counters.  Override with --cpu-watts."""
-FORMATION_PHASES = ("transit", "formation_change")
+FORMATION_PHASES = ("transit",)  # flying the legs in formation (formation_change is the transient of forming)
 MPC_PHASES = ("setup", "input", "prefill", "decode")  # the parties' top label paths (parties/daemon.py, gpt2.py)
 LATENCY_PARTS = ("caption", "share", "mpc_prefill", "mpc_decode", "reconstruct", "guard", "mavlink")
 _BATCH_RX = re.compile(r"event=batch_done session=(\S+) requests=(\d+) ms=(\S+) ids=(\S*) stats=(\{.*\})\s*$")
@@ -233,7 +234,37 @@ def _phase_at(records: list[dict], t: float) -> str | None:
     return phase
 
 
-def formation_metrics(records_by_uav: dict[int, list[dict]], samples: list[dict], spacing: float) -> dict:
+def formation_timeline(records_by_uav: dict[int, list[dict]], initial) -> list[tuple[float, Any]]:
+    """[(t, FormationLayout)]: the scenario's formation, then each approved SetFormation (any member's)."""
+    from uav_node import commands as cmds
+    from uav_node.geometry import FormationLayout
+
+    out = [(-math.inf, FormationLayout.of(initial))] if initial is not None else []
+    changes = []
+    for recs in records_by_uav.values():
+        for r in recs:
+            if r.get("type") == "cycle" and r.get("decision") == "approved" and r.get("command_kind") == "formation":
+                try:
+                    changes.append((r["t_vehicle"], FormationLayout.of(cmds.parse(r["command"]))))
+                except (cmds.CommandParseError, KeyError, TypeError):
+                    continue
+    return out + sorted(changes, key=lambda c: c[0])
+
+
+def _ideal_distances(layout, n: int) -> np.ndarray:
+    """(n, n) distances between the members' slots of `layout` (heading does not change them)."""
+    from uav_node.geometry import slot_body
+
+    slots = np.array([slot_body(layout.shape, n, i, layout.spacing_m) for i in range(n)])
+    return np.linalg.norm(slots[:, None, :] - slots[None, :, :], axis=-1)
+
+
+def formation_metrics(records_by_uav: dict[int, list[dict]], samples: list[dict], initial=None) -> dict:
+    """Formation keeping while every member flies a formation phase: for each pair of members, the horizontal
+    distance minus the distance between their slots in the formation in force (rotation-free shape error),
+    plus each member's nearest-neighbour distance; and the minimum separation over all airborne samples."""
+    timeline = formation_timeline(records_by_uav, initial)
+    errors: list[float] = []
     nn_all: list[float] = []
     min_sep = math.inf
     n = len(records_by_uav)
@@ -241,6 +272,7 @@ def formation_metrics(records_by_uav: dict[int, list[dict]], samples: list[dict]
               for u, recs in records_by_uav.items()}
     idx = dict.fromkeys(cycles, 0)
     phase = dict.fromkeys(cycles)
+    iu = np.triu_indices(n, 1)
     for s in samples:
         pos = np.asarray(s["pos"], dtype=float)
         airborne = [i for i in range(len(pos)) if not s["landed"][i]]
@@ -248,21 +280,23 @@ def formation_metrics(records_by_uav: dict[int, list[dict]], samples: list[dict]
             while idx[u] < len(cycles[u]) and cycles[u][idx[u]]["t_vehicle"] <= s["t"]:
                 phase[u] = cycles[u][idx[u]].get("phase")
                 idx[u] += 1
-        for a in range(len(airborne)):
-            for b in range(a + 1, len(airborne)):
-                min_sep = min(min_sep, float(np.linalg.norm(pos[airborne[a]] - pos[airborne[b]])))
-        if n < 2 or len(airborne) < n or not all(phase.get(u) in FORMATION_PHASES for u in cycles):
+        if len(airborne) > 1:
+            d3 = np.linalg.norm(pos[airborne][:, None, :] - pos[airborne][None, :, :], axis=-1)
+            min_sep = min(min_sep, float(d3[np.triu_indices(len(airborne), 1)].min()))
+        if n < 2 or len(airborne) < n or not timeline or not all(phase.get(u) in FORMATION_PHASES for u in cycles):
             continue
-        d = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=-1)
+        layout = [lay for t, lay in timeline if t <= s["t"]][-1]
+        d = np.linalg.norm(pos[:, None, :2] - pos[None, :, :2], axis=-1)
+        errors.extend((d - _ideal_distances(layout, n))[iu].tolist())
         np.fill_diagonal(d, np.inf)
         nn_all.extend(float(x) for x in d.min(axis=1))
-    errs = [x - spacing for x in nn_all]
     return {
-        "spacing_m": spacing, "samples": len(nn_all),
+        "phases": list(FORMATION_PHASES), "pair_samples": len(errors),
+        "spacing_error_mean_abs_m": round(statistics.fmean(abs(e) for e in errors), 3) if errors else None,
+        "spacing_error_mean_m": round(statistics.fmean(errors), 3) if errors else None,
+        "spacing_std_m": round(statistics.pstdev(errors), 3) if len(errors) > 1 else None,
+        "spacing_variance_m2": round(statistics.pvariance(errors), 3) if len(errors) > 1 else None,
         "nearest_neighbour_m": _summary(nn_all),
-        "spacing_error_mean_abs_m": round(statistics.fmean(abs(e) for e in errs), 3) if errs else None,
-        "spacing_std_m": round(statistics.pstdev(nn_all), 3) if len(nn_all) > 1 else None,
-        "spacing_variance_m2": round(statistics.pvariance(nn_all), 3) if len(nn_all) > 1 else None,
         "min_separation_m": None if math.isinf(min_sep) else round(min_sep, 3),
     }
 
@@ -413,7 +447,7 @@ def run_metrics(run, *, plaintext_check: bool, model_dir: Path | None, cpu_watts
         "communication_bytes": {k: {kk: round(vv) for kk, vv in v.items()} for k, v in comm.items()},
         "communication_by_pair_bytes": {k: round(v) for k, v in sorted(pair.items())},
         "trajectory": trajectory_metrics(records, samples),
-        "formation": formation_metrics(records, samples, float(scenario.mission.formation.spacing)),
+        "formation": formation_metrics(records, samples, scenario.mission.formation),
         "collisions": {"count": len(collisions), "by_other": _count(c["other"] for c in collisions),
                        "events": collisions[:50]},
         "obstacles": obstacle_metrics(scenario, samples, collisions),

@@ -112,6 +112,13 @@ def test_short_secure_mission_writes_a_consistent_report(tmp_path):
     text = (report / "report.md").read_text()
     assert "Table II" in text and "Table III" in text and "| 2 |" in text
 
+    # `privswarm report` rebuilds the same figures from the run directory alone.
+    from scenarios.demo import rebuild_report
+
+    again = rebuild_report(report, plaintext_check=False)["missions"][0]
+    for key in ("cycles", "decisions", "communication_bytes", "trajectory", "formation", "collisions", "no_fly_zones"):
+        assert again[key] == m[key], key
+
 
 def test_killing_a_party_ends_the_demo_with_a_clear_message_and_no_orphans(tmp_path):
     report = tmp_path / "report"
@@ -169,17 +176,26 @@ def test_trajectory_error_is_the_distance_to_the_approved_polyline_until_the_nod
     assert out["error_m"]["max"] == pytest.approx(2.0)
 
 
-def test_formation_spacing_and_separation_count_only_formation_phases():
+def test_formation_error_compares_pair_distances_with_the_formation_in_force():
+    from types import SimpleNamespace
+
+    line = SimpleNamespace(shape="line", spacing=6.0, heading_deg=0.0)  # slots at y = 0, +6, -6
     recs = {u: [{"type": "cycle", "t_vehicle": 0.0, "phase": "transit"},
                 {"type": "cycle", "t_vehicle": 10.0, "phase": "returning"}] for u in range(3)}
-    samples = [_sample(1.0, [[0, 0, -20], [0, 6, -20], [0, 13, -20]]),
-               _sample(11.0, [[0, 0, -20], [0, 2, -20], [0, 30, -20]])]
-    out = formation_metrics(recs, samples, spacing=6.0)
-    assert out["samples"] == 3
-    nn = [6.0, 6.0, 7.0]
-    assert out["spacing_error_mean_abs_m"] == pytest.approx(1 / 3, abs=1e-3)
-    assert out["spacing_std_m"] == pytest.approx(float(np.std(nn)), abs=1e-3)
+    samples = [_sample(1.0, [[0, 0, -20], [0, 6.5, -20], [0, -6, -20]]),
+               _sample(11.0, [[0, 0, -20], [0, 2, -20], [0, 30, -20]])]  # not in formation any more
+    out = formation_metrics(recs, samples, line)
+    assert out["pair_samples"] == 3
+    errors = [0.5, 0.0, 0.5]  # pairs (0, 1), (0, 2), (1, 2): 6.5 - 6, 6 - 6, 12.5 - 12
+    assert out["spacing_error_mean_abs_m"] == pytest.approx(np.mean(np.abs(errors)), abs=1e-3)
+    assert out["spacing_std_m"] == pytest.approx(float(np.std(errors)), abs=1e-3)
     assert out["min_separation_m"] == pytest.approx(2.0)  # separation counts every airborne sample
+    # an approved SetFormation changes the reference: a V of 6 m has different slot distances than the line
+    recs[0].insert(1, {"type": "cycle", "t_vehicle": 0.5, "phase": "transit", "decision": "approved",
+                       "command_kind": "formation",
+                       "command": "Form a V formation with 6 m spacing, heading 0 degrees"})
+    changed = formation_metrics(recs, samples, line)
+    assert changed["pair_samples"] == 3 and changed["spacing_error_mean_abs_m"] != out["spacing_error_mean_abs_m"]
 
 
 def test_no_fly_zone_incursions_count_entries_not_samples():
