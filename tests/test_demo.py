@@ -117,7 +117,7 @@ def test_short_secure_mission_writes_a_consistent_report(tmp_path):
 
     again = rebuild_report(report, plaintext_check=False)["missions"][0]
     for key in ("cycles", "decisions", "communication_bytes", "trajectory", "formation", "collisions", "no_fly_zones"):
-        assert again[key] == m[key], key
+        assert json.loads(json.dumps(again[key], default=str)) == m[key], key
 
 
 def test_killing_a_party_ends_the_demo_with_a_clear_message_and_no_orphans(tmp_path):
