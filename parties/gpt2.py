@@ -22,7 +22,7 @@ import torch
 from protocol import approx, arith, compare, io, nonlinear
 from protocol.errors import ProtocolError
 from protocol.party import Party
-from protocol.ring import RING_DTYPE, encode
+from protocol.ring import FRAC_BITS, RING_DTYPE, encode
 from protocol.shares import AShare, cat
 
 Weight = AShare | torch.Tensor
@@ -81,10 +81,37 @@ def _scores(q: AShare, k: AShare, head_dim: int) -> tuple[AShare, float]:
     return arith.matmul(q, k.transpose(-1, -2)), root
 
 
-def _layernorm(x: AShare, w: Weight, b: Weight, eps: float) -> AShare:
+def _layernorm(x: AShare, w: Weight, b: Weight, eps: float, mean: AShare | None = None) -> AShare:
     gamma = w if isinstance(w, AShare) else w.to(torch.float64)
     beta = b if isinstance(b, AShare) else b.to(torch.float64)
-    return nonlinear.layernorm(x, gamma, beta, eps)
+    return nonlinear.layernorm(x, gamma, beta, eps, mean=mean)
+
+
+def _residual_projection(x: AShare, inp: AShare, w: Weight, b: Weight | None) -> tuple[AShare, AShare | None]:
+    """x + inp @ w + b, and its mean over the last axis in the same truncation round when the width
+    is a power of two (the next LayerNorm's mean: 2 rounds fewer); None otherwise.
+
+    The mean is floor((sum of x + b) + (sum of the untruncated products)) / n (or one more), so it
+    may differ by an ulp from the mean of the truncated outputs, as any truncated mean does."""
+    n = w.shape[-1]
+    if n & (n - 1):
+        out = x + _linear(inp, w, b)
+        return out, None
+    party = inp.party
+    if isinstance(w, AShare):
+        z = arith.ring_matmul(inp.a, w.component_sum()) + arith.ring_matmul(inp.b, w.a)
+        w_frac = w.frac
+    else:
+        w_frac = FRAC_BITS
+        z = arith.ring_matmul(inp.a, encode(w.to(torch.float64), w_frac))
+    rest = x if b is None else x + (b if isinstance(b, AShare) else b.to(torch.float64))
+    if rest.frac != inp.frac:
+        raise ProtocolError("the residual and the projection's input must share a fixed-point scale")
+    with party.label("matmul"):
+        total = z.sum(-1, keepdim=True) + (rest.a.sum(-1, keepdim=True) << w_frac)
+        proj, mean = arith.truncate_many(party, [(z, inp.frac + w_frac, inp.frac),
+                                                 (total, inp.frac + w_frac + n.bit_length() - 1, inp.frac)])
+    return rest + proj, mean
 
 
 @dataclass
@@ -127,7 +154,9 @@ class SecureGPT2:
         wte = self.w("transformer.wte.weight")
         return wte.frac if isinstance(wte, AShare) else 18
 
-    def _attention(self, i: int, x: AShare, cache: KVCache | None, mask: torch.Tensor) -> AShare:
+    def _attention(self, i: int, x: AShare, cache: KVCache | None, mask: torch.Tensor,
+                   residual: AShare) -> tuple[AShare, AShare | None]:
+        """residual + attention(x), and its mean (see _residual_projection)."""
         s = self.shape
         p = f"transformer.h.{i}.attn."
         bsz, t, d = x.shape
@@ -146,32 +175,40 @@ class SecureGPT2:
             scores, temperature = _scores(q, k, s.head_dim)
             ctx = nonlinear.attention(scores, v, mask=mask, temperature=temperature)  # softmax(scores) @ v
             ctx = ctx.permute(0, 2, 1, 3).reshape(bsz, t, d)
-            return _linear(ctx, self.w(p + "c_proj.weight"), self.w(p + "c_proj.bias"))
+            return _residual_projection(residual, ctx, self.w(p + "c_proj.weight"), self.w(p + "c_proj.bias"))
 
-    def _mlp(self, i: int, x: AShare) -> AShare:
+    def _mlp(self, i: int, x: AShare, residual: AShare) -> tuple[AShare, AShare | None]:
+        """residual + MLP(x), and its mean (see _residual_projection)."""
         p = f"transformer.h.{i}.mlp."
         with self.party.label("mlp"):
             hidden = nonlinear.gelu(_linear(x, self.w(p + "c_fc.weight"), self.w(p + "c_fc.bias")), self.gelu)
-            return _linear(hidden, self.w(p + "c_proj.weight"), self.w(p + "c_proj.bias"))
+            return _residual_projection(residual, hidden, self.w(p + "c_proj.weight"), self.w(p + "c_proj.bias"))
 
     def blocks(self, x: AShare, mask: torch.Tensor, cache: KVCache | None = None) -> AShare:
         """All transformer blocks (before the final LayerNorm); mask (B, 1, Tq, Tk), True = attend."""
+        return self.blocks_with_mean(x, mask, cache)[0]
+
+    def blocks_with_mean(self, x: AShare, mask: torch.Tensor,
+                         cache: KVCache | None = None) -> tuple[AShare, AShare | None]:
+        """blocks(), and the output's mean over the last axis when it came for free (else None)."""
         eps = self.shape.layer_norm_epsilon
+        mean = None
         for i in range(self.shape.n_layer):
             p = f"transformer.h.{i}."
             with self.party.label("layernorm"):
-                h = _layernorm(x, self.w(p + "ln_1.weight"), self.w(p + "ln_1.bias"), eps)
-            x = x + self._attention(i, h, cache, mask)
+                h = _layernorm(x, self.w(p + "ln_1.weight"), self.w(p + "ln_1.bias"), eps, mean)
+            x, mean = self._attention(i, h, cache, mask, x)
             with self.party.label("layernorm"):
-                h = _layernorm(x, self.w(p + "ln_2.weight"), self.w(p + "ln_2.bias"), eps)
-            x = x + self._mlp(i, h)
-        return x
+                h = _layernorm(x, self.w(p + "ln_2.weight"), self.w(p + "ln_2.bias"), eps, mean)
+            x, mean = self._mlp(i, h, x)
+        return x, mean
 
-    def lm_head(self, h: AShare) -> AShare:
-        """Final LayerNorm and logits (..., V); tied to wte unless the model has lm_head.weight."""
+    def lm_head(self, h: AShare, mean: AShare | None = None) -> AShare:
+        """Final LayerNorm and logits (..., V); tied to wte unless the model has lm_head.weight.
+        `mean`: h's mean over the last axis if the caller has it (blocks_with_mean)."""
         with self.party.label("layernorm"):
             h = _layernorm(h, self.w("transformer.ln_f.weight"), self.w("transformer.ln_f.bias"),
-                           self.shape.layer_norm_epsilon)
+                           self.shape.layer_norm_epsilon, mean)
         with self.party.label("lm_head"):
             if self._wte_t is None:
                 head = self.weights.get("lm_head.weight", self.w("transformer.wte.weight"))
@@ -185,7 +222,7 @@ class SecureGPT2:
         _check_batch(lengths, onehot.shape[0])
         positions, mask = prompt_layout(lengths, onehot.shape[1])
         x = self.embed(onehot, positions)
-        return self.lm_head(self.blocks(x, mask))
+        return self.lm_head(*self.blocks_with_mean(x, mask))
 
     def generate(self, prompt: AShare, lengths: list[int], max_new_tokens: int, eos_id: int | None = None,
                  stop_at_eos: bool = False) -> AShare:
@@ -214,7 +251,7 @@ class SecureGPT2:
         self.timings, self.step_rounds, self.step_cpu = [], [], []
         started, rounds, cpu = time.perf_counter(), self.party.meter.total.rounds, time.thread_time()
         with self.party.label("prefill"):
-            hidden = self.blocks(self.embed(prompt, positions), mask, cache)[:, -1:, :]
+            hidden, mean = _last(*self.blocks_with_mean(self.embed(prompt, positions), mask, cache))
         self.timings.append(("prefill", time.perf_counter() - started))
         self.step_rounds.append(("prefill", self.party.meter.total.rounds - rounds))
         self.step_cpu.append(("prefill", time.thread_time() - cpu))
@@ -225,7 +262,7 @@ class SecureGPT2:
         for step in range(max_new_tokens):
             started, rounds, cpu = time.perf_counter(), self.party.meter.total.rounds, time.thread_time()
             with self.party.label("decode"):
-                logits = self.lm_head(hidden)
+                logits = self.lm_head(hidden, mean)
                 with self.party.label("argmax"):
                     onehot = compare.argmax(logits, dim=-1)  # (B, 1, V), frac 0
                 ids.append(AShare(self.party, (onehot.a * vocab_index).sum(-1), (onehot.b * vocab_index).sum(-1), 0))
@@ -240,13 +277,18 @@ class SecureGPT2:
                     last = self.shape.n_positions - 1
                     pos = torch.tensor([[min(n + step, last)] for n in lengths], dtype=torch.long)
                     keep = torch.cat([keep, torch.ones(bsz, 1, dtype=torch.bool)], dim=1)
-                    hidden = self.blocks(self.embed(onehot, pos), keep[:, None, None, :], cache)
+                    hidden, mean = self.blocks_with_mean(self.embed(onehot, pos), keep[:, None, None, :], cache)
             self.timings.append(("decode", time.perf_counter() - started))
             self.step_rounds.append(("decode", self.party.meter.total.rounds - rounds))
             self.step_cpu.append(("decode", time.thread_time() - cpu))
             if stop:
                 break
         return cat(ids, dim=1)
+
+
+def _last(x: AShare, mean: AShare | None) -> tuple[AShare, AShare | None]:
+    """The last position of (B, T, d) hidden states and of their means."""
+    return x[:, -1:, :], (None if mean is None else mean[:, -1:, :])
 
 
 def usable_steps(length: int, n_positions: int) -> int:

@@ -378,8 +378,12 @@ def layernorm(
     gamma: AShare | torch.Tensor | None = None,
     beta: AShare | torch.Tensor | None = None,
     eps: float = approx.LAYERNORM_EPS,
+    mean: AShare | None = None,
 ) -> AShare:
     """LayerNorm over the last axis: (x - mean) * rsqrt(var + eps) * gamma + beta.
+
+    `mean`, if given, is x's mean over the last axis (keepdim) already computed by the caller
+    (parties.gpt2 gets it in the truncation round of the projection that produced x).
 
     The variance is accumulated at 2F bits before one truncation, so it is exact
     to an ulp; valid while sum((x - mean)^2) < 2^22, |x - mean| < 2^13 and |gamma| < 64.
@@ -394,7 +398,7 @@ def layernorm(
     f = x.frac
     n = x.shape[-1]
     with party.label("layernorm"):
-        centred = x - x.mean(-1, keepdim=True)
+        centred = x - (x.mean(-1, keepdim=True) if mean is None else mean)
         sq = product_additive(centred, centred).sum(-1, keepdim=True)  # frac 2f, exact
         if gamma is None:
             var_n, scaled = truncate_many(party, [(sq, 2 * f, f)])[0], centred
