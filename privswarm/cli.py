@@ -39,6 +39,9 @@ keys_app = typer.Typer(
     no_args_is_help=True,
 )
 app.add_typer(keys_app, name="keys")
+deploy_app = typer.Typer(help="Deployment set-up: keys, weight shares and the UAVs' model files in one directory.",
+                         no_args_is_help=True)
+app.add_typer(deploy_app, name="deploy")
 
 model_app = typer.Typer(
     help="Model import: secret-share a Hugging Face GPT-2 into one weight-share file per party.",
@@ -172,6 +175,35 @@ def _parse_host_options(values: list[str]) -> dict[str, list[str]]:
             raise typer.BadParameter(f"expected ROLE=HOSTNAME, got {value!r}", param_hint="--host")
         hosts.setdefault(role.strip(), []).append(host.strip())
     return hosts
+
+
+@deploy_app.command("init")
+def deploy_init(
+    directory: Annotated[Path, typer.Argument(help="Deployment directory (created): keys/ (PKI and MAVLink keys), "
+                                              "shares/ (one weight-share file per party), uav-model/ (tokenizer "
+                                              "and config only, for the UAVs). What already exists is kept.",
+                                              file_okay=False)],
+    uavs: Annotated[int, typer.Option("--uavs", min=1, help="UAVs to issue keys for.")] = 4,
+    model_dir: Annotated[Path, typer.Option("--model", help="The command model to share (default: the shipped "
+                                            "one).", file_okay=False)] = DEFAULT_MODEL_DIR,
+    host: Annotated[list[str] | None, typer.Option("--host", help="Extra SubjectAltName as ROLE=HOSTNAME "
+                                                   "(repeatable), as for keys init.",
+                                                   metavar="ROLE=HOSTNAME")] = None,
+) -> None:
+    """Everything a deployment needs before its daemons start (docker compose's one-shot setup service)."""
+    from parties.weights import WeightError
+    from protocol.pki import PkiError
+    from scenarios.demo import DemoError, prepare_deployment
+
+    try:
+        files = prepare_deployment(directory, uavs, model_dir, hosts=_parse_host_options(host or []))
+    except (PkiError, WeightError, DemoError) as exc:
+        typer.echo(f"privswarm deploy init: {exc}", err=True)
+        raise typer.Exit(code=1) from exc
+    for name, path in files.items():
+        typer.echo(f"{name}: {path}")
+    typer.echo("Give each party only keys/<its role>/, keys/ca.pem, shares/party-<i>.safetensors and "
+               "shares/manifest.json; each UAV keys/uav-<i>/, keys/mavlink/uav-<i>.key, keys/ca.pem and uav-model/.")
 
 
 @keys_app.command("init")

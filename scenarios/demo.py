@@ -129,15 +129,18 @@ def free_udp_base(n: int, host: str = "127.0.0.1") -> int:
     raise DemoError("no free UDP port range on 127.0.0.1")
 
 
-def prepare_deployment(work: Path, n_uavs: int, model_dir: Path) -> dict[str, Path]:
-    """Keys, weight shares and the UAVs' model files (tokenizer + config only) under `work`."""
+def prepare_deployment(work: Path, n_uavs: int, model_dir: Path,
+                       hosts: dict[str, list[str]] | None = None) -> dict[str, Path]:
+    """Keys, weight shares and the UAVs' model files (tokenizer + config only) under `work`; what exists is kept.
+
+    `privswarm deploy init` (docker compose's setup service) and the demo both use this."""
     from parties.weights import share_model
     from protocol.mavlink_keys import create_mavlink_keys
     from protocol.pki import init_deployment
 
     keys = work / "keys"
     if not (keys / "ca.pem").exists():
-        init_deployment(keys, n_uavs)
+        init_deployment(keys, n_uavs, hosts=hosts)
         create_mavlink_keys(keys, n_uavs)
     missing = [i for i in range(n_uavs) if not (keys / f"uav-{i}" / "cert.pem").exists()
                or not (keys / "mavlink" / f"uav-{i}.key").exists()]
