@@ -372,3 +372,16 @@ def test_a_formation_reroutes_as_one_body_round_the_zone():
     direct = np.array([[42, 42, -25], [75, 45, -25]], dtype=float)
     assert gd.formation_zone_crossed(sc.no_fly_zones, direct, layout, 4) is zone
     assert gd.formation_zone_crossed(sc.no_fly_zones, paths[0], layout, 4) is None
+
+
+def test_set_formation_flies_round_the_leader_to_a_slot_behind_it():
+    """A member ahead of its leader (back from a task) goes round it to its slot, not at it: in a four-node run it
+    flew straight at the leader, stopped for it (the right of way) and both waited for each other."""
+    me = gd.VehicleState(index=2, position=(60, 10, -25), battery_pct=80)
+    leader = (40, 10, -25)
+    plan = approve("Form a V formation with 5 m spacing, heading 0 degrees", vehicle=me, others={0: leader},
+                   buildings=[])
+    pts = np.vstack([me.position, plan.points()])
+    np.testing.assert_allclose(pts[-1], geo.formation_target(leader, V5, 3, 2))
+    straight = np.vstack([me.position, pts[-1]])
+    assert _min_dist_to_point(straight, leader) < 3.5 <= _min_dist_to_point(pts, leader)

@@ -421,7 +421,9 @@ def _formation(cmd: c.SetFormation, ctx: GuardContext, pos: np.ndarray) -> Plan:
     targets = _formation_targets(ctx, layout, np.asarray(leader, dtype=float))
     target = targets[me]
     _check(ctx, target[None, :], separation=False)  # the slot itself first: a refusal names it, not the path
-    path = _around(ctx, pos, target)  # to the slot around any no-fly zone in the way (the slot is the UAV's geometry)
+    # To the slot round any no-fly zone and any other UAV in the way (the slot is the UAV's geometry): a member
+    # coming back from a task would otherwise fly at its leader, holding between it and its slot.
+    path = _around(ctx, pos, target, peers=True)
     speed = ctx.limits.plan_speed_ms
     _check(ctx, np.vstack([pos, path]), slot_targets=targets)
     return Plan(cmd, Action.GOTO, _wps(path, speed), speed_ms=speed)

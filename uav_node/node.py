@@ -69,7 +69,7 @@ STARTUP_TIMEOUT_S = 30.0
 # faster than YIELD_HEAD_ON_MS), only the higher index stops.  A four-node urban-4 run had a follower overtake its
 # leader in a formation reroute (the leader started late) and collide.
 YIELD_RADIUS_M = 5.0  # 2.5 x the guard's MIN_SEPARATION_M: from 5 m/s an X2 stops in ~2 m, plus a 4 Hz beacon's age
-YIELD_CONE_DEG = 60.0  # wider than a formation neighbour's bearing when passing abreast would not be
+YIELD_CONE_DEG = 45.0  # narrower than the 53 degrees at which a path round a UAV (guard.PEER_PLAN_MARGIN_M) sees it
 YIELD_HEAD_ON_MS = 0.3  # slower than this the other is hovering, not coming
 YIELD_TIMEOUT_S = 10.0  # stopped this long for the same UAV: the plan fails and the next cycle judges anew
 
