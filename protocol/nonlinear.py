@@ -61,7 +61,7 @@ def exp(x: AShare) -> AShare:
 
     Error: <= 1 ulp + 1e-5 relative; so relative error <= 1e-3 wherever
     e^x >= 2^-8 (x >= -5.5) and absolute error <= 2^-17 on all of x <= 0.
-    22 rounds (the clamp's comparison runs beside the polynomial).  Positive inputs are outside the range.
+    20 rounds (the clamp's comparison runs beside the polynomial).  Positive inputs are outside the range.
     """
     party = x.party
     f_in = x.frac
@@ -81,13 +81,13 @@ def exp(x: AShare) -> AShare:
             poly = _accumulate([(y, coefs[1]), (y2, coefs[2]), (y34[0], coefs[3]), (y34[1], coefs[4])],
                                2 * internal)
             poly = truncate(poly.add_public_ring(coefs[0] << internal), internal)
-            for _ in range(approx.EXP_HALVINGS):
-                poly = mul(poly, poly)
+            for step in range(approx.EXP_HALVINGS):
+                # the last squaring truncates straight to the output's bits (one truncation, not two)
+                poly = mul(poly, poly, out_frac=f_in if step == approx.EXP_HALVINGS - 1 else None)
             return poly
 
         keep, poly = run_parallel(party, clamp, power)  # the clamp's MSB rides on the polynomial's rounds
-        poly = bit_mul(keep, poly)
-        return truncate(poly, internal - f_in)
+        return bit_mul(keep, poly)
 
 
 # -- normalisation, reciprocal, rsqrt ------------------------------------------------
@@ -244,15 +244,18 @@ def gelu(x: AShare, variant: str = approx.DEFAULT_GELU) -> AShare:
             t2 = mul(t, t)
             return t, t2, mul(stack([t2, t2]), stack([t, t2]))
 
-        # [x > B], [x < -B]: the range MSB (8 rounds) rides on the powers' rounds (6)
-        flags, (t, t2, t34) = run_parallel(party, lambda: msb(stack([(-x) + bound, x + bound])), powers)
-        c = _ring_coefs(approx.GELU_EVEN_COEFS, cf)
-        half = int(encode(0.5, cf))
-        core = _accumulate([(x, half), (t, c[1]), (t2, c[2]), (t34[0], c[3]), (t34[1], c[4])], x.frac + cf)
-        core = core.add_public_ring(c[0] << x.frac)
-        x_hi = AShare(party, x.a << cf, x.b << cf, x.frac + cf)
-        chosen = bit_mul(flags, stack([x_hi - core, -core]))
-        return truncate(core + chosen[0] + chosen[1], cf)
+        def inside() -> AShare:
+            t, t2, t34 = powers()
+            c = _ring_coefs(approx.GELU_EVEN_COEFS, cf)
+            half = int(encode(0.5, cf))
+            core = _accumulate([(x, half), (t, c[1]), (t2, c[2]), (t34[0], c[3]), (t34[1], c[4])], x.frac + cf)
+            return truncate(core.add_public_ring(c[0] << x.frac), cf)
+
+        # [x > B], [x < -B]: the range MSB (8 rounds) rides on the polynomial's rounds (8); the selection
+        # then works on the truncated polynomial (x above B and 0 below are still exact).
+        flags, core = run_parallel(party, lambda: msb(stack([(-x) + bound, x + bound])), inside)
+        chosen = bit_mul(flags, stack([x - core, -core]))
+        return core + chosen[0] + chosen[1]
 
 
 def _gelu_paper(x: AShare) -> AShare:
