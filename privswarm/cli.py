@@ -42,6 +42,10 @@ app.add_typer(keys_app, name="keys")
 deploy_app = typer.Typer(help="Deployment set-up: keys, weight shares and the UAVs' model files in one directory.",
                          no_args_is_help=True)
 app.add_typer(deploy_app, name="deploy")
+check_app = typer.Typer(help="Validate a party's or a UAV node's config and try its connections (names what is wrong: "
+                        "a host not in a certificate, an unreachable endpoint, a clock out of a certificate's "
+                        "window).", no_args_is_help=True)
+app.add_typer(check_app, name="check-config")
 
 model_app = typer.Typer(
     help="Model import: secret-share a Hugging Face GPT-2 into one weight-share file per party.",
@@ -204,6 +208,47 @@ def deploy_init(
         typer.echo(f"{name}: {path}")
     typer.echo("Give each party only keys/<its role>/, keys/ca.pem, shares/party-<i>.safetensors and "
                "shares/manifest.json; each UAV keys/uav-<i>/, keys/mavlink/uav-<i>.key, keys/ca.pem and uav-model/.")
+
+
+def _print_report(report) -> None:
+    for line in report.lines():
+        typer.echo(line)
+    if not report.passed:
+        typer.echo(f"{len(report.failed)} check(s) failed", err=True)
+        raise typer.Exit(code=1)
+
+
+@check_app.command("party")
+def check_party_command(
+    index: Annotated[int, typer.Option("--index", min=0, max=2, help="The party: 0, 1 (operator stations), "
+                                       "2 (compute server).")],
+    config: Annotated[Path | None, typer.Option("--config", help="The party's JSON config file.", exists=True,
+                                                dir_okay=False)] = None,
+    addresses: Annotated[str | None, typer.Option("--addresses", help="Override: comma-separated host:port of "
+                                                  "parties 0, 1, 2.")] = None,
+    keys_dir: Annotated[Path | None, typer.Option("--keys-dir", help="Override: the deployment key "
+                                                  "directory.")] = None,
+    timeout: Annotated[float, typer.Option("--timeout", min=0.1, help="Seconds per connection attempt.")] = 3.0,
+) -> None:
+    """Validate a party daemon's config and try mutual TLS to the two other parties."""
+    from protocol.check_config import check_party
+
+    overrides = {"addresses": [a.strip() for a in addresses.split(",")] if addresses else None,
+                 "keys_dir": str(keys_dir) if keys_dir else None}
+    _print_report(check_party(config, index, {k: v for k, v in overrides.items() if v is not None}, timeout))
+
+
+@check_app.command("node")
+def check_node_command(
+    uav_id: Annotated[int, typer.Option("--uav-id", min=0, help="The UAV's index.")],
+    config: Annotated[Path, typer.Option("--config", help="The node's JSON config file.", exists=True,
+                                         dir_okay=False)],
+    timeout: Annotated[float, typer.Option("--timeout", min=0.1, help="Seconds per connection attempt.")] = 3.0,
+) -> None:
+    """Validate a UAV node's config and files, and try mutual TLS to the three parties."""
+    from protocol.check_config import check_node
+
+    _print_report(check_node(config, uav_id, timeout))
 
 
 @keys_app.command("init")
