@@ -218,3 +218,46 @@ def test_obstacle_encounters_and_avoidance():
     assert clean["encounters"] == 2 and clean["avoided"] == 2 and clean["by_obstacle"] == {name: 2}
     hit = obstacle_metrics(sc, samples, [{"t": 1.5, "uav": 0, "other": f"building{k}", "speed": 2.0}])  # geom name
     assert hit["avoided"] == 1 and hit["success_rate"] == 0.5
+
+
+def test_ctrl_c_stops_every_process_and_still_reports(tmp_path):
+    """SIGINT (what Ctrl-C sends) mid-mission; the expert source keeps this one free of the parties."""
+    report = tmp_path / "report"
+    demo = subprocess.Popen([script("privswarm"), "demo", "--scenario", "urban-2", "--source", "expert",
+                             "--report", str(report), "--no-progress"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=_env(), cwd=tmp_path)
+    try:
+        records = report / "mission" / "uav-logs" / "uav-1.jsonl"
+        deadline = time.monotonic() + 120
+        while not (records.exists() and '"type": "cycle"' in records.read_text()):
+            assert demo.poll() is None, demo.stdout.read()
+            assert time.monotonic() < deadline, "no decision cycle within 120 s"
+            time.sleep(0.3)
+        table = json.loads((report / "mission" / "processes.json").read_text())
+        demo.send_signal(signal.SIGINT)
+        out, _ = demo.communicate(timeout=120)
+    finally:
+        if demo.poll() is None:
+            demo.kill()
+            demo.wait()
+    assert demo.returncode == 1 and "interrupted (Ctrl-C or SIGTERM): stopping every process" in out, out
+    assert set(table) == {"swarm-sim", "uav-0", "uav-1"}
+    assert not [n for n, e in table.items() if _alive(e["pid"])], "orphaned processes"
+    assert (report / "report.md").exists() and json.loads((report / "metrics.json").read_text())["missions"]
+
+
+def test_scale_flies_each_size_and_plots_the_figures(tmp_path):
+    report = tmp_path / "scale"
+    done = subprocess.run([script("privswarm"), "scale", "--sizes", "2,3", "--source", "expert", "--max-cycles", "2",
+                           "--report", str(report), "--no-progress"], capture_output=True, text=True, env=_env(),
+                          timeout=600, cwd=tmp_path)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    rows = json.loads((report / "scaling.json").read_text())
+    assert [r["uavs"] for r in rows] == [2, 3]
+    for r in rows:
+        m = json.loads((report / f"size-{r['uavs']}" / "metrics.json").read_text())["missions"][0]
+        assert r["cycles"] == m["cycles"] == 2 * r["uavs"]
+        assert m["run"]["n_uavs"] == r["uavs"]
+    assert (report / "scaling.png").stat().st_size > 1000
+    text = (report / "report.md").read_text()
+    assert "| 2 |" in text and "| 3 |" in text
