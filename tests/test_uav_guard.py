@@ -385,3 +385,14 @@ def test_set_formation_flies_round_the_leader_to_a_slot_behind_it():
     np.testing.assert_allclose(pts[-1], geo.formation_target(leader, V5, 3, 2))
     straight = np.vstack([me.position, pts[-1]])
     assert _min_dist_to_point(straight, leader) < 3.5 <= _min_dist_to_point(pts, leader)
+
+
+def test_a_legal_path_close_by_another_uav_goes_round_it_too():
+    """3 m abeam of a hovering UAV is legal (> MIN_SEPARATION_M) but the node would stop for it on the way (its
+    right of way: a UAV ahead within 5 m); the guard plans round it (PEER_PLAN_MARGIN_M) when that way is clear."""
+    me = gd.VehicleState(index=3, position=(10, 10, -25), battery_pct=80)
+    leader = (30, 13, -25)
+    plan = approve("Move to position (50, 10, -25) at 5 m/s", vehicle=me, others={0: leader}, buildings=[])
+    pts = np.vstack([me.position, plan.points()])
+    assert _min_dist_to_point(pts, leader) >= gd.PEER_PLAN_MARGIN_M * math.cos(math.radians(7.5)) - 1e-6
+    np.testing.assert_allclose(pts[-1], [50, 10, -25])

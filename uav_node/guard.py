@@ -35,6 +35,7 @@ independent plain MoveTo commands are each approved against the other's current 
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections import Counter
 from collections.abc import Mapping, Sequence
@@ -495,13 +496,33 @@ def _leg_clear_of_peers(ctx: GuardContext, pos: np.ndarray, goal: np.ndarray, *,
     path = _around(ctx, pos, goal) if zones else geo.leg(pos, goal)
     try:
         _check(ctx, np.vstack([pos, path]))
-        return path
     except _Refused as r:
         if r.reason is not Reason.TOO_CLOSE_TO_UAV or r.at_end:
             raise
-    path = _around(ctx, pos, goal, zones=zones, peers=True)
-    _check(ctx, np.vstack([pos, path]))
+        path = _around(ctx, pos, goal, zones=zones, peers=True)
+        _check(ctx, np.vstack([pos, path]))
+        return path
+    if _closest_peer_m(ctx, np.vstack([pos, path])) < PEER_PLAN_MARGIN_M - SAMPLE_STEP_M:
+        # Legal but close: a UAV passed within a few metres would make this one stop for it on the way (the
+        # node's right of way); go round it when that way is clear too.
+        with contextlib.suppress(_Refused):
+            around = _around(ctx, pos, goal, zones=zones, peers=True)
+            _check(ctx, np.vstack([pos, around]))
+            return around
     return path
+
+
+def _closest_peer_m(ctx: GuardContext, path: np.ndarray) -> float:
+    """How close a path's level part comes to another UAV at its level (inf: none there)."""
+    pts = geo.sample_polyline(path, SAMPLE_STEP_M)
+    high = float(-pts[:, 2].min())
+    peers = _peers_at(ctx, high)
+    if not peers:
+        return math.inf
+    level = pts[np.abs(-pts[:, 2] - high) < DEPTH_TOL_M]
+    if len(level) < 2:
+        return math.inf
+    return float(min(np.linalg.norm(level[:, :2] - q[:2], axis=1)[1:].min() for q in peers))
 
 
 def _reroute(cmd: c.Reroute, ctx: GuardContext, pos: np.ndarray) -> Plan:
