@@ -28,7 +28,8 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from uav_node.commands import MAX_ALTITUDE_M, Formation, Side, fmt
 
 CITY_SIZE_M = 100.0  # the seed's 100 x 100 m urban block
-SWARM_SIZE_RANGE = (2, 8)
+SWARM_SIZE_RANGE = (2, 8)  # swarm sizes the dataset samples
+MAX_SWARM_SIZE = 64  # scenario.MAX_SWARM_SIZE: a state of a bigger scenario's swarm (urban-16) is still valid
 MAX_DISTANCE_M = 200.0  # sensing range for obstacles ahead; farther ones are not reported at all
 AT_HOME_TOLERANCE_M = 1.0  # how close to home counts as "at home" (GNSS-grade precision)
 MIN_AIRBORNE_ALTITUDE_M = 1.0  # below this a UAV is on the ground, whatever its phase says
@@ -141,7 +142,7 @@ class MissionState(_Model):
     """One UAV's situation: what the captioner may describe and the expert decides on."""
 
     uav_id: Annotated[int, Field(ge=0)]
-    swarm_size: Annotated[int, Field(ge=SWARM_SIZE_RANGE[0], le=SWARM_SIZE_RANGE[1])]
+    swarm_size: Annotated[int, Field(ge=SWARM_SIZE_RANGE[0], le=MAX_SWARM_SIZE)]
     position: Point3
     home: Point2
     phase: Phase

@@ -267,6 +267,29 @@ def test_a_wall_beside_the_inspection_point_is_not_an_obstacle_ahead():
     assert _expert(lead, on_leg) == "Climb to 55 m altitude to clear obstacle"
 
 
+@pytest.mark.parametrize("name", ["urban-2", "urban-3", "urban-4", "urban-8", "urban-16"])
+def test_every_shipped_swarm_can_form_up_at_home_and_be_captioned(name):
+    """The formation laid out around the leader's pad at the mission altitude lies inside the geofence and clear of
+    the buildings (urban-8/16 started at the map edge: the grid behind the leader was outside the fence), and the
+    last UAV's caption state validates (urban-16's 16 UAVs were past MissionState's 2..8)."""
+    from scenarios.scenario import load_scenario
+    from uav_node.guard import BUILDING_MARGIN_M, MissionLimits
+
+    sc = load_scenario(name)
+    lim, n, alt = MissionLimits.from_scenario(sc), sc.swarm.size, sc.mission.altitude
+    layout = geo.FormationLayout.of(sc.mission.formation)
+    lead = (*sc.swarm.homes[0], -alt)
+    for k in range(n):
+        x, y, _ = geo.formation_target(lead, layout, n, k)
+        assert lim.x_min <= x <= lim.x_max and lim.y_min <= y <= lim.y_max, (k, x, y)
+        assert not any(b.contains_xy(x, y, BUILDING_MARGIN_M) and b.height + BUILDING_MARGIN_M > alt
+                       for b in sc.buildings), (k, x, y)
+    m = Mission(sc, n - 1)
+    v = _snap(0.0, (*sc.swarm.homes[n - 1], 0.0), landed=True, armed=False)
+    m.update(v, {})
+    assert _expert(m, v) == f"Take off to {c.fmt(alt)} m altitude"
+
+
 def test_swarm_beacons_are_signed_checked_and_not_replayable(tmp_path):
     from protocol.pki import init_deployment
 

@@ -33,10 +33,11 @@ dynamic_obstacles:
   - [42, 80, -0.75]
   speed: 8.0
   loop: true
+# car-2's road starts east of the home pads (it ran over them).
 - name: car-2
   kind: ground_vehicle
   path:
-  - [12, 45, -0.75]
+  - [35, 45, -0.75]
   - [75, 45, -0.75]
   speed: 6.0
   loop: true
@@ -67,15 +68,18 @@ links:
       0: {latency_ms: 80, jitter_ms: 20, loss_pct: 5.0}
 swarm:
   size: 8
+  # The grid's layout at 3 m: UAV 0 (the leader, the grid's front-left corner) at the front-left pad, so
+  # forming up only spreads the block out; clear of B1 and B2, and far enough from the map edge for the
+  # rear rows (they started at x = 4..8, where the grid formed behind them lay outside the geofence).
   homes:
-  - [5.0, 38.0]
-  - [5.0, 41.0]
-  - [5.0, 44.0]
-  - [5.0, 47.0]
-  - [5.0, 50.0]
-  - [5.0, 53.0]
-  - [5.0, 56.0]
-  - [5.0, 59.0]
+  - [26.0, 36.0]
+  - [26.0, 39.0]
+  - [26.0, 42.0]
+  - [23.0, 36.0]
+  - [23.0, 39.0]
+  - [23.0, 42.0]
+  - [20.0, 36.0]
+  - [20.0, 39.0]
   home_yaw_deg: 0
 mission:
   altitude: 25
