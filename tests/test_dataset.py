@@ -254,7 +254,7 @@ def test_priority_order(over, expected):
     {"battery_pct": 120.0},
     {"visibility_pct": -1.0},
     {"uav_id": 4},  # not below swarm_size
-    {"swarm_size": 9},
+    {"swarm_size": 65},  # above MAX_SWARM_SIZE (the dataset samples 2..8; bigger scenario swarms are valid)
     {"position": {"x": 150.0, "y": 30.0, "z": -12.0}},  # outside the city
     {"phase": "on_ground"},  # airborne position
     {"phase": "at_home"},  # not at home
