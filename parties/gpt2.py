@@ -81,12 +81,6 @@ def _scores(q: AShare, k: AShare, head_dim: int) -> tuple[AShare, float]:
     return arith.matmul(q, k.transpose(-1, -2)), root
 
 
-def _layernorm(x: AShare, w: Weight, b: Weight, eps: float, mean: AShare | None = None) -> AShare:
-    gamma = w if isinstance(w, AShare) else w.to(torch.float64)
-    beta = b if isinstance(b, AShare) else b.to(torch.float64)
-    return nonlinear.layernorm(x, gamma, beta, eps, mean=mean)
-
-
 def _residual_projection(x: AShare, inp: AShare, w: Weight, b: Weight | None) -> tuple[AShare, AShare | None]:
     """x + inp @ w + b, and its mean over the last axis in the same truncation round when the width
     is a power of two (the next LayerNorm's mean: 2 rounds fewer); None otherwise.
@@ -154,14 +148,24 @@ class SecureGPT2:
         wte = self.w("transformer.wte.weight")
         return wte.frac if isinstance(wte, AShare) else 18
 
-    def _attention(self, i: int, x: AShare, cache: KVCache | None, mask: torch.Tensor,
-                   residual: AShare) -> tuple[AShare, AShare | None]:
-        """residual + attention(x), and its mean (see _residual_projection)."""
+    def _ln_linear(self, x: AShare, mean: AShare | None, ln: str, w: str | Weight, b: str | None) -> AShare:
+        """LayerNorm `ln` of x, then the linear layer w, b (nonlinear.layernorm_linear: 2 rounds fewer)."""
+        gamma, beta = self.w(ln + ".weight"), self.w(ln + ".bias")
+        weight = self.w(w) if isinstance(w, str) else w
+        bias = None if b is None else self.w(b)
+        return nonlinear.layernorm_linear(x, gamma if isinstance(gamma, AShare) else gamma.to(torch.float64),
+                                          beta if isinstance(beta, AShare) else beta.to(torch.float64), weight,
+                                          bias, self.shape.layer_norm_epsilon, mean)
+
+    def _attention(self, i: int, residual: AShare, mean: AShare | None, cache: KVCache | None,
+                   mask: torch.Tensor) -> tuple[AShare, AShare | None]:
+        """residual + attention(ln_1(residual)), and its mean (see _residual_projection)."""
         s = self.shape
         p = f"transformer.h.{i}.attn."
-        bsz, t, d = x.shape
+        bsz, t, d = residual.shape
+        with self.party.label("layernorm"):
+            qkv = self._ln_linear(residual, mean, f"transformer.h.{i}.ln_1", p + "c_attn.weight", p + "c_attn.bias")
         with self.party.label("attention"):
-            qkv = _linear(x, self.w(p + "c_attn.weight"), self.w(p + "c_attn.bias"))
 
             def heads(z: AShare) -> AShare:
                 return z.reshape(bsz, t, s.n_head, s.head_dim).permute(0, 2, 1, 3)
@@ -177,11 +181,13 @@ class SecureGPT2:
             ctx = ctx.permute(0, 2, 1, 3).reshape(bsz, t, d)
             return _residual_projection(residual, ctx, self.w(p + "c_proj.weight"), self.w(p + "c_proj.bias"))
 
-    def _mlp(self, i: int, x: AShare, residual: AShare) -> tuple[AShare, AShare | None]:
-        """residual + MLP(x), and its mean (see _residual_projection)."""
+    def _mlp(self, i: int, residual: AShare, mean: AShare | None) -> tuple[AShare, AShare | None]:
+        """residual + MLP(ln_2(residual)), and its mean (see _residual_projection)."""
         p = f"transformer.h.{i}.mlp."
+        with self.party.label("layernorm"):
+            fc = self._ln_linear(residual, mean, f"transformer.h.{i}.ln_2", p + "c_fc.weight", p + "c_fc.bias")
         with self.party.label("mlp"):
-            hidden = nonlinear.gelu(_linear(x, self.w(p + "c_fc.weight"), self.w(p + "c_fc.bias")), self.gelu)
+            hidden = nonlinear.gelu(fc, self.gelu)
             return _residual_projection(residual, hidden, self.w(p + "c_proj.weight"), self.w(p + "c_proj.bias"))
 
     def blocks(self, x: AShare, mask: torch.Tensor, cache: KVCache | None = None) -> AShare:
@@ -191,30 +197,20 @@ class SecureGPT2:
     def blocks_with_mean(self, x: AShare, mask: torch.Tensor,
                          cache: KVCache | None = None) -> tuple[AShare, AShare | None]:
         """blocks(), and the output's mean over the last axis when it came for free (else None)."""
-        eps = self.shape.layer_norm_epsilon
         mean = None
         for i in range(self.shape.n_layer):
-            p = f"transformer.h.{i}."
-            with self.party.label("layernorm"):
-                h = _layernorm(x, self.w(p + "ln_1.weight"), self.w(p + "ln_1.bias"), eps, mean)
-            x, mean = self._attention(i, h, cache, mask, x)
-            with self.party.label("layernorm"):
-                h = _layernorm(x, self.w(p + "ln_2.weight"), self.w(p + "ln_2.bias"), eps, mean)
-            x, mean = self._mlp(i, h, x)
+            x, mean = self._attention(i, x, mean, cache, mask)
+            x, mean = self._mlp(i, x, mean)
         return x, mean
 
     def lm_head(self, h: AShare, mean: AShare | None = None) -> AShare:
         """Final LayerNorm and logits (..., V); tied to wte unless the model has lm_head.weight.
         `mean`: h's mean over the last axis if the caller has it (blocks_with_mean)."""
-        with self.party.label("layernorm"):
-            h = _layernorm(h, self.w("transformer.ln_f.weight"), self.w("transformer.ln_f.bias"),
-                           self.shape.layer_norm_epsilon, mean)
+        if self._wte_t is None:
+            head = self.weights.get("lm_head.weight", self.w("transformer.wte.weight"))
+            self._wte_t = head.T if isinstance(head, AShare) else head.T.contiguous().to(torch.float64)
         with self.party.label("lm_head"):
-            if self._wte_t is None:
-                head = self.weights.get("lm_head.weight", self.w("transformer.wte.weight"))
-                self._wte_t = head.T if isinstance(head, AShare) else head.T.contiguous()
-            return arith.matmul(h, self._wte_t) if isinstance(self._wte_t, AShare) \
-                else arith.matmul_public(h, self._wte_t)
+            return self._ln_linear(h, mean, "transformer.ln_f", self._wte_t, None)
 
     # -- whole passes -------------------------------------------------------------
     def forward_logits(self, onehot: AShare, lengths: list[int]) -> AShare:

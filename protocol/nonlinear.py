@@ -177,18 +177,21 @@ def reciprocal(x: AShare, split: bool = False):
         return mul(y, s, out_frac=f)
 
 
-def _rsqrt_mantissa(m: AShare, out_frac: int) -> AShare:
+def _rsqrt_mantissa(m: AShare, out_frac: int, extra: list[tuple[torch.Tensor, int, int]] | None = None):
     """1/sqrt(m) for m in [0.5, 1) at NEWTON_FRAC bits, returned at out_frac bits.
 
     Cubic initial guess (approx.RSQRT_INIT) c0 + c1 m + m^2 (c2 + c3 m) in 4 rounds (m^2 and
     c2 + c3 m share theirs), then RSQRT_NEWTON_STEPS Newton steps y' = (3y - (m y) y^2) / 2:
     y^2 and m y share their rounds, then one fused product-and-truncation gives y' (4 rounds a step).
+    With `extra` truncation terms (truncate_many's), they ride on the first round and
+    (y, their results) is returned.
     """
     party = m.party
     nf = approx.NEWTON_FRAC
     c0, c1, c2, c3 = approx.RSQRT_INIT
     k1, k3 = int(encode(c1, FRAC_BITS)), int(encode(c3, FRAC_BITS))
-    m2, u = truncate_many(party, [(product_additive(m, m), 2 * nf, nf), (m.a * k3, nf + FRAC_BITS, nf)])
+    m2, u, *riders = truncate_many(party, [(product_additive(m, m), 2 * nf, nf), (m.a * k3, nf + FRAC_BITS, nf),
+                                           *(extra or [])])
     u = u + c2
     # c1 m at 2 nf bits plus m^2 (c2 + c3 m) at 2 nf bits, one truncation (|sum| < 4 * 2^56).
     z = ((m.a * k1) << (nf - FRAC_BITS)) + product_additive(m2, u)
@@ -200,7 +203,7 @@ def _rsqrt_mantissa(m: AShare, out_frac: int) -> AShare:
         # 3y at 2 nf bits minus (m y) y^2 at 2 nf bits, read at 2 nf + 1 bits: the halving is exact.
         z = ((y.a * 3) << nf) - product_additive(my, y2)
         y = truncate_many(party, [(z, 2 * nf + 1, target)])[0]
-    return y
+    return y if extra is None else (y, riders)
 
 
 def _rsqrt_scale(onehot: AShare, f: int, factor: float = 1.0) -> tuple[AShare, int]:
@@ -391,38 +394,97 @@ def layernorm(
     The variance is accumulated at 2F bits before one truncation, so it is exact
     to an ulp; valid while sum((x - mean)^2) < 2^22, |x - mean| < 2^13 and |gamma| < 64.
 
-    Rounds (30, was 51): the mean (2); the sum of squares and (x - mean) * gamma in one
+    Rounds (27, was 51): the mean (2); the sum of squares and (x - mean) * gamma in one
     truncation (2); rsqrt of n var + n eps = sum((x - mean)^2) + n eps, whose 1/n is folded
     into the public power-of-two scale as sqrt(n) (10 to normalise; the mantissa and
-    (x - mean) * gamma * scale in one multiplication, 2; the mantissa's rsqrt, 12); and one
+    (x - mean) * gamma * scale in one multiplication, 2; the mantissa's rsqrt, 8); and one
     last multiplication by the rsqrt mantissa (2).
     """
     party = x.party
-    f = x.frac
-    n = x.shape[-1]
     with party.label("layernorm"):
-        centred = x - (x.mean(-1, keepdim=True) if mean is None else mean)
-        sq = product_additive(centred, centred).sum(-1, keepdim=True)  # frac 2f, exact
-        if gamma is None:
-            var_n, scaled = truncate_many(party, [(sq, 2 * f, f)])[0], centred
-        elif isinstance(gamma, AShare):
-            var_n, scaled = truncate_many(party, [(sq, 2 * f, f),
-                                                  (product_additive(centred, gamma.broadcast_to(centred.shape)),
-                                                   f + gamma.frac, f)])
-        else:
-            k = encode(gamma.to(torch.float64), FRAC_BITS)
-            var_n, scaled = truncate_many(party, [(sq, 2 * f, f), (centred.a * k, f + FRAC_BITS, f)])
-        var_n = var_n + n * eps  # n (var + eps)
-        with party.label("rsqrt"):
-            factor, onehot = _normalize_factor(var_n)
-            s, s_frac = _rsqrt_scale(onehot, f, factor=math.sqrt(n))
-            m, scaled = mul_many([(var_n, factor, approx.NEWTON_FRAC),
-                                  (scaled, s.broadcast_to(scaled.shape), LAYERNORM_SCALED_FRAC)])
-            y = _rsqrt_mantissa(m, 20)
-        out = mul(scaled, y.broadcast_to(scaled.shape), out_frac=f)
+        scaled, y, _ = _layernorm_parts(x, gamma, eps, mean, None)
+        out = mul(scaled, y.broadcast_to(scaled.shape), out_frac=x.frac)
         if beta is not None:
             out = out + (beta.broadcast_to(out.shape) if isinstance(beta, AShare) else beta)
         return out
 
 
-__all__ = ["exp", "reciprocal", "rsqrt", "gelu", "softmax", "attention", "layernorm", "FRAC_BITS"]
+def layernorm_linear(
+    x: AShare,
+    gamma: AShare | torch.Tensor,
+    beta: AShare | torch.Tensor,
+    w: AShare | torch.Tensor,
+    bias: AShare | torch.Tensor | None = None,
+    eps: float = approx.LAYERNORM_EPS,
+    mean: AShare | None = None,
+) -> AShare:
+    """layernorm(x, gamma, beta) @ w + bias (w of shape (n, out)), 2 rounds fewer than both.
+
+    The rsqrt mantissa y is one scalar per row, so LN(x) @ w = y * (scaled @ w) + beta @ w:
+    scaled @ w and beta @ w are truncated in the first round of y's initial guess, and one
+    multiplication by y after the Newton step finishes the product.  Valid while
+    |LN(x) @ w| < 2^13 (and as layernorm)."""
+    party = x.party
+    f = x.frac
+    with party.label("layernorm"):
+        scaled, y, (scaled_w, beta_w) = _layernorm_parts(
+            x, gamma, eps, mean,
+            lambda sc: [(_product_additive_matmul(party, sc, w), sc.frac + _frac_of(w), LAYERNORM_SCALED_FRAC),
+                        (_product_additive_matmul(party, beta, w), _frac_of(beta) + _frac_of(w), f)])
+        out = mul(scaled_w, y.broadcast_to(scaled_w.shape), out_frac=f) + beta_w
+        if bias is not None:
+            out = out + (bias if isinstance(bias, AShare) else bias.to(torch.float64))
+        return out
+
+
+def _frac_of(v: AShare | torch.Tensor) -> int:
+    return v.frac if isinstance(v, AShare) else FRAC_BITS
+
+
+def _product_additive_matmul(party, u: AShare | torch.Tensor, w: AShare | torch.Tensor) -> torch.Tensor:
+    """This party's 3-of-3 additive part of u @ w (frac: the sum of both), for shared or public u and w
+    (a public one encoded at FRAC_BITS); local."""
+    if isinstance(u, AShare) and isinstance(w, AShare):
+        return ring_matmul(u.a, w.component_sum()) + ring_matmul(u.b, w.a)
+    if isinstance(u, AShare):
+        return ring_matmul(u.a, encode(w.to(torch.float64), FRAC_BITS))
+    u_ring = encode(u.to(torch.float64), FRAC_BITS)
+    if isinstance(w, AShare):
+        return ring_matmul(u_ring.reshape(1, -1), w.a).reshape(w.shape[-1])
+    prod = ring_matmul(u_ring.reshape(1, -1), encode(w.to(torch.float64), FRAC_BITS)).reshape(w.shape[-1])
+    return prod if party.index == 0 else torch.zeros_like(prod)
+
+
+def _layernorm_parts(x: AShare, gamma: AShare | torch.Tensor | None, eps: float, mean: AShare | None,
+                     riders) -> tuple[AShare, AShare, list[AShare]]:
+    """(scaled, y, riders' results): LN(x) = scaled * y + beta with scaled = (x - mean) * gamma *
+    sqrt(n) * 2^(-(k - F + 1) / 2) at LAYERNORM_SCALED_FRAC bits and y the rsqrt mantissa at 20 bits.
+    `riders(scaled)` may return truncation terms to ride on the rsqrt's first round."""
+    party = x.party
+    f = x.frac
+    n = x.shape[-1]
+    centred = x - (x.mean(-1, keepdim=True) if mean is None else mean)
+    sq = product_additive(centred, centred).sum(-1, keepdim=True)  # frac 2f, exact
+    if gamma is None:
+        var_n, scaled = truncate_many(party, [(sq, 2 * f, f)])[0], centred
+    elif isinstance(gamma, AShare):
+        var_n, scaled = truncate_many(party, [(sq, 2 * f, f),
+                                              (product_additive(centred, gamma.broadcast_to(centred.shape)),
+                                               f + gamma.frac, f)])
+    else:
+        k = encode(gamma.to(torch.float64), FRAC_BITS)
+        var_n, scaled = truncate_many(party, [(sq, 2 * f, f), (centred.a * k, f + FRAC_BITS, f)])
+    var_n = var_n + n * eps  # n (var + eps)
+    with party.label("rsqrt"):
+        factor, onehot = _normalize_factor(var_n)
+        s, _ = _rsqrt_scale(onehot, f, factor=math.sqrt(n))
+        m, scaled = mul_many([(var_n, factor, approx.NEWTON_FRAC),
+                              (scaled, s.broadcast_to(scaled.shape), LAYERNORM_SCALED_FRAC)])
+        if riders is None:
+            return scaled, _rsqrt_mantissa(m, 20), []
+        y, results = _rsqrt_mantissa(m, 20, riders(scaled))
+        return scaled, y, results
+
+
+__all__ = ["exp", "reciprocal", "rsqrt", "gelu", "softmax", "attention", "layernorm", "layernorm_linear",
+           "FRAC_BITS"]

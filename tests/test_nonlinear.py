@@ -165,3 +165,31 @@ def test_attention_equals_softmax_times_values_in_fewer_rounds():
     assert float((fused - ref).abs().max()) <= 1e-3
     assert float((fused - ref).abs().max()) <= float((plain - ref).abs().max()) + 4 * ULP
     assert fused_rounds == plain_rounds - 2
+
+
+@pytest.mark.parametrize("secret", ["all", "none", "mixed"])
+def test_layernorm_linear_equals_layernorm_then_matmul_in_two_rounds_fewer(secret):
+    torch.manual_seed(13)
+    x = torch.randn(2, 5, 64, dtype=torch.float64) * 3 + 1
+    gamma, beta = torch.rand(64, dtype=torch.float64) + 0.5, torch.randn(64, dtype=torch.float64) * 0.3
+    w, bias = torch.randn(64, 48, dtype=torch.float64) * 0.2, torch.randn(48, dtype=torch.float64)
+
+    def prog(p):
+        xs = io.share_from_party(p, 0, x, x.shape)
+        shared = [io.share_from_party(p, 1, t, t.shape) for t in (gamma, beta, w, bias)]
+        public = [gamma, beta, w, bias]
+        args = shared if secret == "all" else public if secret == "none" else [shared[0], beta, shared[2], bias]
+        before = p.meter.snapshot().rounds
+        fused = nonlinear.layernorm_linear(xs, *args)
+        middle = p.meter.snapshot().rounds
+        ln = nonlinear.layernorm(xs, args[0], args[1])
+        plain = (arith.matmul(ln, args[2]) if secret != "none" else arith.matmul_public(ln, w)) + args[3]
+        after = p.meter.snapshot().rounds
+        return decode(io.reveal(fused)), decode(io.reveal(plain)), middle - before, after - middle
+
+    fused, plain, fused_rounds, plain_rounds = run_local(prog)[0]
+    ln = torch.nn.functional.layer_norm(_fixed(x), (64,), _fixed(gamma), _fixed(beta), eps=approx.LAYERNORM_EPS)
+    ref = ln @ _fixed(w) + _fixed(bias)
+    assert float((fused - ref).abs().max()) <= 1e-4
+    assert float((fused - ref).abs().max()) <= float((plain - ref).abs().max()) + 8 * ULP
+    assert fused_rounds == plain_rounds - 2
