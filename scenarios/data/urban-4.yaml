@@ -15,6 +15,8 @@ buildings:
 - {name: B5, x: 85, y: 40, size_x: 10, size_y: 20, height: 15}
 - {name: B6, x: 45, y: 88, size_x: 18, size_y: 10, height: 50}
 - {name: B7, x: 85, y: 80, size_x: 12, size_y: 12, height: 22}
+# A 28 m mast ahead of the leader's pad, on the first leg: the swarm climbs over it (below the 30 m return altitude).
+- {name: M1, x: 28, y: 39, size_x: 3, size_y: 3, height: 28}
 no_fly_zones:
 # NFZ-1 sits on the direct leg from waypoint 0 to waypoint 1: the swarm reroutes around it.
 - name: NFZ-1
@@ -72,7 +74,7 @@ swarm:
   - [20.0, 47.0]
   home_yaw_deg: 0
   # UAV 1 starts on a part-charged pack: it reaches the 30 % return reserve mid-mission and goes home alone.
-  battery_pct: [100, 42, 100, 100]
+  battery_pct: [100, 37, 100, 100]
 mission:
   altitude: 25
   cruise_speed: 5
