@@ -31,6 +31,16 @@ other members' *slots*, not their current positions: the members move together, 
 separation that matters is between the slots (the spacing must be at least MIN_SEPARATION_M).
 The guard does no time-parameterised deconfliction: two vehicles sent to the same point by
 independent plain MoveTo commands are each approved against the other's current position.
+
+The vehicle computes the way, the model names the point: a plain path (MoveTo, Inspect, Reroute,
+return) that passes another UAV's position too close (or legally but within PEER_PLAN_MARGIN_M)
+has its level part planned round the UAVs there instead of being refused, as SetFormation's path
+always is (a target on top of another UAV is still refused); Inspect and SetFormation go round
+no-fly zones.  A Reroute with a formation in force is flown by the formation as one body: each
+member flies the reference point's path round the zones (translated by minus every member's
+slot offset) plus its own offset, to its slot around the target (`formation_zone_crossed` is the
+same judgement for the caption).  In flight the node keeps the right of way
+(`uav_node.node.YIELD_RADIUS_M`).
 """
 
 from __future__ import annotations
