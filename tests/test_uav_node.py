@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import os
 import random
@@ -265,6 +266,18 @@ def test_a_wall_beside_the_inspection_point_is_not_an_obstacle_ahead():
     on_leg = facing_b3((40.0, 25.0, -25.0), 12.0)  # waypoint 1 (75, 45) is 30 degrees off the nose, 40 m away
     lead.update(on_leg, {})
     assert _expert(lead, on_leg) == "Climb to 55 m altitude to clear obstacle"
+    # The mast M1 6.5 m ahead of the leader's pad: not an obstacle taking off or forming up (no level leg yet; the
+    # plaintext model, never shown one on the pad, answered Climb, Land and Take off in turn), one in transit.
+    m0 = Mission(sc, 0)
+    pad = VehicleSnapshot(0.0, (20.0, 38.0, -12.0), (0.0, 0.0, 0.0), 0.0, 90.0, True, False, {"front": 6.5})
+    m0.update(pad, {})
+    assert m0.phase is Phase.ON_GROUND and observation_state(m0.observation(pad, {})).obstacle is None
+    m0.command_completed(c.TakeOff(altitude_m=25))
+    up = dataclasses.replace(pad, position=(20.0, 38.0, -25.0))
+    m0.update(up, {})
+    assert m0.phase is Phase.FORMATION_CHANGE and observation_state(m0.observation(up, {})).obstacle is None
+    m0.reached, m0.step, m0.phase = 1, 1, Phase.TRANSIT
+    assert _expert(m0, up) == "Climb to 38 m altitude to clear obstacle"
 
 
 @pytest.mark.parametrize("name", ["urban-2", "urban-3", "urban-4", "urban-8", "urban-16"])

@@ -438,13 +438,25 @@ class Mission:
                 kept[name] = d
         return cap.identify_hits(v.position, v.yaw_deg, kept, self.scenario.buildings)
 
-    def path_target(self) -> tuple[float, float]:
-        """Where this UAV's next level leg goes: its pending task's point, home, or its slot around the waypoint."""
+    def path_target(self, v: VehicleSnapshot, peers: Mapping[int, object] | None = None) -> tuple[float, float]:
+        """Where this UAV's next level leg goes: nowhere on its pad, taking off or holding over a survey point (its
+        own position); else its pending task's point, home, its slot around the leader while forming up, or its
+        slot around the waypoint."""
+        here = (v.position[0], v.position[1])
+        if self.phase is Phase.ON_GROUND or self.phase is Phase.SURVEY:
+            return here
         if self.going_home:
             return self.home[0], self.home[1]
         task = self._task_point()
         if task is not None:
             return task
+        if self.phase is Phase.FORMATION_CHANGE and self.formation is not None:
+            if self.uav_id == 0:
+                return here
+            lead = (peers or {}).get(0)
+            if lead is not None:
+                slot = geo.formation_target(lead.position, self.formation, self.n, self.uav_id)
+                return float(slot[0]), float(slot[1])
         wp = self.next_waypoint()
         if wp is None:
             return self.home[0], self.home[1]
@@ -453,14 +465,16 @@ class Mission:
             return float(slot[0]), float(slot[1])
         return wp[0], wp[1]
 
-    def obstacle_on_path(self, v: VehicleSnapshot, hits: Mapping[str, cap.RangeHit]) -> dict[str, cap.RangeHit]:
+    def obstacle_on_path(self, v: VehicleSnapshot, hits: Mapping[str, cap.RangeHit],
+                         peers: Mapping[int, object] | None = None) -> dict[str, cap.RangeHit]:
         """The hits without the forward one when it is not on the path ahead (see LEG_MIN_M): a UAV descending onto
         its inspection point beside a tower, or hovering at its slot facing a wall, has nothing ahead to climb over
-        (it climbed, then came down to look again, for ever)."""
+        (it climbed, then came down to look again, for ever); nor has one taking off or forming up beside a mast
+        (the plaintext model, never shown an obstacle on the pad, answered Climb, Land and Take off in turn)."""
         front = hits.get(cap.AHEAD_RAY)
         if front is None:
             return dict(hits)
-        tx, ty = self.path_target()
+        tx, ty = self.path_target(v, peers)
         dx, dy = tx - v.position[0], ty - v.position[1]
         leg = math.hypot(dx, dy)
         off = abs((math.degrees(math.atan2(dy, dx)) - v.yaw_deg + 180.0) % 360.0 - 180.0) if leg > 0 else 180.0
@@ -478,7 +492,7 @@ class Mission:
         return cap.Observation(
             uav_id=self.uav_id, swarm_size=self.n, position=v.position, velocity=v.velocity,
             battery_pct=v.battery_pct, link_pct=link_pct, home=self.home[:2], plan=self.plan(), landed=v.landed,
-            obstacles=self.obstacle_on_path(v, self.obstacle_hits(v, others)), movers_tracked=0,
+            obstacles=self.obstacle_on_path(v, self.obstacle_hits(v, others), peers), movers_tracked=0,
             no_fly_zones=tuple(sc.no_fly_zones),
             events=tuple(self.pending_events()), others=members, visibility_pct=sc.visibility_pct,
             wind_ned=tuple(sc.wind.mean), gust_ms=gust, time_of_day=time.strftime("%H:%M"),
