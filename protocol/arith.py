@@ -226,7 +226,8 @@ def mul(x: AShare, y: AShare, out_frac: int | None = None) -> AShare:
     if x.party is not y.party:
         raise ShareError("shares belong to different parties or sessions")
     try:
-        torch.broadcast_shapes(x.shape, y.shape)
+        if x.shape != y.shape:  # equal shapes broadcast; torch.broadcast_shapes costs ~25 us a call
+            torch.broadcast_shapes(x.shape, y.shape)
     except RuntimeError as exc:
         raise ShareError(f"cannot multiply shapes {tuple(x.shape)} and {tuple(y.shape)}") from exc
     with x.party.label("mul"):

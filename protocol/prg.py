@@ -8,9 +8,9 @@ protocols consume.  Keys never leave this object and are never logged.
 
 from __future__ import annotations
 
+import math
 import os
 
-import numpy as np
 import torch
 from cryptography.hazmat.primitives.ciphers import Cipher, algorithms, modes
 
@@ -57,11 +57,10 @@ class PRG:
     def random(self, shape: tuple[int, ...] | torch.Size, dtype: torch.dtype = torch.int64) -> torch.Tensor:
         """Uniform random tensor: int64 = uniform over Z_2^64, uint8 = uniform bytes."""
         shape = tuple(shape)
-        count = int(np.prod(shape, dtype=np.int64)) if shape else 1
-        itemsize = torch.empty((), dtype=dtype).element_size()
+        count = math.prod(shape)
         if count == 0:
             return torch.empty(shape, dtype=dtype)
-        buf = self.random_bytes(count * itemsize)
+        buf = self.random_bytes(count * dtype.itemsize)
         return torch.frombuffer(buf, dtype=dtype).reshape(shape)
 
 

@@ -37,6 +37,8 @@ def _check_same(x: _Share, y: _Share) -> None:
 
 
 def _check_broadcast(x: _Share, shape) -> None:
+    if x.shape == shape:  # the common case; torch.broadcast_shapes costs ~25 us a call
+        return
     try:
         torch.broadcast_shapes(x.shape, tuple(shape))
     except RuntimeError:
