@@ -49,6 +49,8 @@ RELINK_MIN_INTERVAL_S = 10.0
 RELINK_MAX_INTERVAL_S = 300.0
 """Reopens of the zenoh session after failed link checks are this far apart at least (doubling while
 they keep failing, up to the maximum), so a peer that never echoes cannot keep this party relinking."""
+RELINK_OPEN_ATTEMPTS = 10
+"""Tries (1 s apart) to open the new zenoh session of a relink before the error propagates."""
 
 
 class DaemonConfig(BaseModel):
@@ -207,6 +209,7 @@ class PartyDaemon:
             self.presence.close()
         if self.session is not None:
             self.session.close()
+        self.session = self.presence = None
 
     # -- link checks (parties.link_check) --------------------------------------------
     def _on_presence(self, role: str, alive: bool) -> None:
@@ -245,7 +248,16 @@ class PartyDaemon:
                         reason="a link did not echo after it came up; reopening the zenoh session"))
         self._links.reset()
         self._close_network()
-        self._open_network()
+        for attempt in range(1, RELINK_OPEN_ATTEMPTS + 1):
+            try:
+                self._open_network()
+                return
+            except Exception as exc:  # e.g. the listen port not free again yet; the error text may hold addresses
+                log.warning(_kv(event="relink_retry", attempt=attempt, error=type(exc).__name__))
+                self._close_network()
+                if attempt == RELINK_OPEN_ATTEMPTS:
+                    raise
+                time.sleep(1.0)
 
     def stop(self) -> None:
         self._stop.set()

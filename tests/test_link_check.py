@@ -110,3 +110,37 @@ def test_send_failures_while_the_session_reopens_are_survived():
         assert checker.pending() == set() and _wait_failed(checker, 0.6) == []
     finally:
         checker.close()
+
+
+def test_a_daemon_relink_reopens_its_session_and_retries_a_failed_open(monkeypatch):
+    """PartyDaemon._relink (what a failed check triggers): a new zenoh session with everything declared again;
+    an open that fails (the listen port not free yet) is retried; a second relink soon after is deferred."""
+    from parties import daemon as daemon_mod
+    from protocol.bench_processes import free_addresses
+
+    d = daemon_mod.PartyDaemon(daemon_mod.DaemonConfig(party=2, deployment="relink-test", insecure=True,
+                                                       addresses=free_addresses(3), op_timeout_s=2))
+    d.start()
+    try:
+        old_zid = str(d.session.info.zid())
+        real_open, calls = d._open_network, []
+
+        def flaky_open() -> None:
+            calls.append(1)
+            if len(calls) == 1:
+                raise OSError("address in use")
+            real_open()
+
+        monkeypatch.setattr(d, "_open_network", flaky_open)
+        monkeypatch.setattr(daemon_mod.time, "sleep", lambda s: None)
+        d._relink([0])
+        assert len(calls) == 2
+        assert str(d.session.info.zid()) != old_zid
+        assert len(d._entities) == 2 and sorted(d._ctl_pubs) == [0, 1]
+        assert d.presence.is_alive("compute-server")  # its own token again
+        new_zid = str(d.session.info.zid())
+        d._relink([0])  # too soon: deferred, the link is checked again instead
+        assert str(d.session.info.zid()) == new_zid and d._links.pending() == {0}
+    finally:
+        d.close()
+    assert d.session is None
