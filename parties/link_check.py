@@ -39,8 +39,9 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 log = logging.getLogger("privswarm.party")
 
-DEFAULT_TIMEOUT_S = 5.0
-"""How long a link may take to echo after it came up (a tiny message; no computation involved)."""
+DEFAULT_TIMEOUT_S = 10.0
+"""How long a link may take to echo after it came up: a tiny message answered off the peer's main loop,
+so only a link or host that is unusable anyway (an MPC op would time out first) takes that long."""
 POLL_S = 0.05
 
 _PREFIX = b'{"type":"p'  # how Echo.model_dump_json starts; other control messages do not
