@@ -396,3 +396,16 @@ def test_a_legal_path_close_by_another_uav_goes_round_it_too():
     pts = np.vstack([me.position, plan.points()])
     assert _min_dist_to_point(pts, leader) >= gd.PEER_PLAN_MARGIN_M * math.cos(math.radians(7.5)) - 1e-6
     np.testing.assert_allclose(pts[-1], [50, 10, -25])
+
+
+def test_an_inspection_behind_a_tower_goes_round_it():
+    """The tower (15..25, 75..85), 40 m tall, stands between the UAV and the point at 25 m: the way goes round it
+    (a four-node run's inspection was refused into_building for ever behind urban-4's mast); a plain MoveTo the
+    same way is still refused (the model chose the straight line)."""
+    me = gd.VehicleState(index=1, position=(10, 80, -25), battery_pct=80)
+    plan = approve("Inspect point (30, 80) from 15 m altitude", vehicle=me, others={})
+    pts = np.vstack([me.position, plan.points()])
+    dense = geo.sample_polyline(pts, 0.1)
+    gap = geo.box_signed_distance(dense[:, :2], (BUILDING.x, BUILDING.y), (BUILDING.size_x / 2, BUILDING.size_y / 2))
+    assert gap.min() >= gd.BUILDING_MARGIN_M and np.allclose(pts[-1], [30, 80, -15])
+    assert refusal("Move to position (30, 80, -25) at 5 m/s", vehicle=me, others={}) is Reason.INTO_BUILDING

@@ -529,6 +529,17 @@ def test_in_flight_a_uav_stops_for_one_ahead_and_head_on_the_higher_index_gives_
     high = executor(2)
     high.tick()
     assert high.active.yielding_to == 0
+    # Converging from the side (off the cone): the higher index stops for the lower one, not the other way round.
+    peers.clear()
+    peers[0] = SimpleNamespace(position=(12.0, 13.0, -25.0), velocity=(0.0, -2.0, 0.0))  # 3.6 m off, 56 degrees
+    side = executor(1)
+    side.tick()
+    assert side.active.yielding_to == 0
+    peers.clear()
+    peers[2] = SimpleNamespace(position=(12.0, 13.0, -25.0), velocity=(0.0, -2.0, 0.0))
+    lower = executor(0)
+    lower.tick()
+    assert lower.active.yielding_to is None
 
 
 def test_config_errors_name_the_field(tmp_path):

@@ -462,14 +462,15 @@ def shortest_path_around(start: Sequence[float], goal: Sequence[float], polygons
 
 def reroute_waypoints(start: Sequence[float], goal: Sequence[float], zones: Sequence[Vec], margin: float,
                       bounds: tuple[float, float, float, float] | None = None, points: Sequence[Vec] = (),
-                      point_margin: float = 0.0) -> Vec | None:
+                      point_margin: float = 0.0, boxes: Sequence[Vec] = (), box_margin: float = 0.0) -> Vec | None:
     """(k, 2) waypoints from start to goal around zone polygons inflated by `margin`; None if unreachable.
 
     Each zone is planned around as its convex hull inflated by `margin` (conservative for a
     concave zone).  Where start or goal lies within the margin of a zone, that zone's margin
     shrinks to leave them outside; a start inside a zone ignores that zone (the path leaves
     it); a goal inside one makes the goal unreachable.  `points` (other vehicles, (x, y)) are
-    planned around as discs of radius `point_margin`, shrunk the same way around start and goal.
+    planned around as discs of radius `point_margin`, and `boxes` (building footprints, polygons) with
+    `box_margin`, both shrunk the same way around start and goal.
     """
     s, g = np.asarray(start, dtype=float)[:2], np.asarray(goal, dtype=float)[:2]
     polys = []
@@ -482,6 +483,10 @@ def reroute_waypoints(start: Sequence[float], goal: Sequence[float], zones: Sequ
             polys.append(poly)
     for q in points:
         poly = planning_polygon(np.asarray(q, dtype=float)[None, :2], point_margin, keep_outside=(s, g))
+        if poly is not None and len(poly) >= 3:
+            polys.append(poly)
+    for b in boxes:
+        poly = planning_polygon(np.asarray(b, dtype=float), box_margin, keep_outside=(s, g))
         if poly is not None and len(poly) >= 3:
             polys.append(poly)
     return shortest_path_around(s, g, polys, bounds)

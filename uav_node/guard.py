@@ -71,6 +71,7 @@ NFZ_VERTICAL_MARGIN_M = 2.0  # keep-out above / below a zone's altitude band: ba
 NFZ_PLAN_MARGIN_M = 5.0  # reroutes plan this far out, twice the check margin, so they always pass the check
 PEER_PLAN_MARGIN_M = 4.0  # paths around another UAV keep twice MIN_SEPARATION_M, as NFZ_PLAN_MARGIN_M does
 BUILDING_MARGIN_M = 1.0  # around and above a building box: airframe half-span (0.31 m) + position error
+BUILDING_PLAN_MARGIN_M = 2.0  # paths round a building plan twice the check margin out, as NFZ_PLAN_MARGIN_M does
 SAMPLE_STEP_M = 0.5  # path sample spacing; the keep-out margins hold to within half of it
 DEPTH_TOL_M = 0.05  # numerical slack on every limit, below the commands' 0.1 m resolution
 MIN_TRACK_SPEED_MS = 0.5  # below this the velocity does not say where the vehicle is going: use its yaw
@@ -466,6 +467,11 @@ def _detour(cmd: c.Detour, ctx: GuardContext, pos: np.ndarray, speed: float) -> 
     return Plan(cmd, Action.GOTO, _wps(path, speed), speed_ms=speed, resume_leg=True)
 
 
+def _box_polygon(b: Building) -> np.ndarray:
+    hx, hy = b.size_x / 2, b.size_y / 2
+    return np.array([(b.x - hx, b.y - hy), (b.x + hx, b.y - hy), (b.x + hx, b.y + hy), (b.x - hx, b.y + hy)])
+
+
 def _zone_polygon(z: NoFlyZone) -> np.ndarray:
     return np.asarray(z.vertices(), dtype=float)
 
@@ -490,8 +496,10 @@ def _around(ctx: GuardContext, pos: np.ndarray, goal: np.ndarray, *, zones: bool
     high = max(-pos[2], -goal[2])
     polys = [_zone_polygon(z) for z in _zones_between(ctx, high, high)] if zones else []
     points = [p[:2] for p in _peers_at(ctx, high)] if peers else []
+    # Buildings that reach the leg's level (with their margin) are gone round too: the model names the point.
+    boxes = [_box_polygon(b) for b in ctx.buildings if b.height + BUILDING_MARGIN_M > high - DEPTH_TOL_M]
     pts2 = geo.reroute_waypoints(pos, goal, polys, NFZ_PLAN_MARGIN_M, bounds=ctx.limits.bounds, points=points,
-                                 point_margin=PEER_PLAN_MARGIN_M)
+                                 point_margin=PEER_PLAN_MARGIN_M, boxes=boxes, box_margin=BUILDING_PLAN_MARGIN_M)
     if pts2 is None:
         raise _Refused(Reason.PATH_CROSSES_NFZ, "no path around the no-fly zones to the target")
     return geo.lift_path(pos, pts2, goal[2])

@@ -66,8 +66,9 @@ STARTUP_TIMEOUT_S = 30.0
 # Right of way in flight (the guard judges a plan once, against where the others are then; formation members fly
 # their own paths, not synchronised): a UAV flying a leg stops while another is ahead of it (within YIELD_CONE_DEG
 # of its way) closer than YIELD_RADIUS_M, and carries on once it is clear.  Head-on (the other coming towards it
-# faster than YIELD_HEAD_ON_MS), only the higher index stops.  A four-node urban-4 run had a follower overtake its
-# leader in a formation reroute (the leader started late) and collide.
+# faster than YIELD_HEAD_ON_MS), only the higher index stops; so does a higher index converging on a lower one
+# within YIELD_RADIUS_M from any side.  Four-node urban-4 runs had a follower overtake its leader in a formation
+# reroute (the leader started late) and two followers cross to their slots while forming up: both collided.
 YIELD_RADIUS_M = 5.0  # 2.5 x the guard's MIN_SEPARATION_M: from 5 m/s an X2 stops in ~2 m, plus a 4 Hz beacon's age
 YIELD_CONE_DEG = 45.0  # narrower than the 53 degrees at which a path round a UAV (guard.PEER_PLAN_MARGIN_M) sees it
 YIELD_HEAD_ON_MS = 0.3  # slower than this the other is hovering, not coming
@@ -442,6 +443,9 @@ class Executor:
             dist = float(np.linalg.norm(rel))
             if k == self.index or dist > YIELD_RADIUS_M or dist < 1e-6:
                 continue
+            closing = -float(rel @ (np.asarray(peer.velocity, dtype=float) - np.asarray(v.velocity, dtype=float)))
+            if k < self.index and closing / dist > YIELD_HEAD_ON_MS:
+                return k  # converging on a UAV with the right of way (from any side): stop, let it pass
             if float(rel @ way) / dist < math.cos(math.radians(YIELD_CONE_DEG)):
                 continue  # behind or beside
             towards = float(np.asarray(peer.velocity, dtype=float) @ (-rel / dist))
