@@ -162,13 +162,36 @@ def bench_gpt2(
                                          "over Zenoh with mutual TLS).")] = "processes",
     public_weights: Annotated[bool, typer.Option("--public-weights", help="Weights in plaintext at the parties "
                                                  "(prompt and output still secret).")] = False,
-    json_path: Annotated[Path, typer.Option("--json", help="Write the results as JSON to this file.",
-                                            dir_okay=False)] = Path("bench-results/gpt2.json"),
+    json_path: Annotated[Path | None, typer.Option("--json", help="Write the results as JSON to this file "
+                                                   "(default bench-results/gpt2.json, with --netem "
+                                                   "bench-results/gpt2-netem.json).", dir_okay=False)] = None,
+    netem: Annotated[str | None, typer.Option("--netem", help="Network profile(s), comma-separated: lan (1 Gbit/s, "
+                                              "0.5 ms), wan (100 Mbit/s, 20 ms), lossy (wan + 50 ms jitter, 1 % "
+                                              "loss as retransmission stalls). Runs the compose topology in network "
+                                              "namespaces (protocol.netns; needs root) and times secure generation "
+                                              "requests from a UAV client per profile.")] = None,
+    repeats: Annotated[int, typer.Option("--repeats", min=1, help="With --netem: requests per profile.")] = 1,
 ) -> None:
     """Secure GPT-2 prefill and per-token generation time, bytes and rounds by phase, beside transformers."""
+    if netem is not None:
+        from parties.bench_netem import run_netem_benchmark
+        from protocol.netns import NetnsUnavailable
+
+        if public_weights:
+            raise typer.BadParameter("--netem serves weight shares through the daemons; no --public-weights",
+                                     param_hint="--public-weights")
+        profiles = tuple(p.strip() for p in netem.split(",") if p.strip())
+        try:
+            run_netem_benchmark(config, prompt, new_tokens, profiles, repeats,
+                                json_path or Path("bench-results/gpt2-netem.json"))
+        except (ValueError, NetnsUnavailable) as exc:
+            typer.echo(f"privswarm bench gpt2: {exc}", err=True)
+            raise typer.Exit(code=2) from exc
+        return
     from parties.bench_gpt2 import run_gpt2_benchmark
 
-    run_gpt2_benchmark(config, prompt, new_tokens, parties, public_weights, json_path)
+    run_gpt2_benchmark(config, prompt, new_tokens, parties, public_weights,
+                       json_path or Path("bench-results/gpt2.json"))
 
 
 def _parse_host_options(values: list[str]) -> dict[str, list[str]]:

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import itertools
 import json
 import os
 import queue
@@ -74,6 +75,7 @@ model loading on a loaded 2-core machine)."""
 NETNS_DIR = Path("/var/run/netns")
 ETC_NETNS = Path("/etc/netns")
 _OWNED = re.compile(r"^psw(\d+)-")
+_INSTANCES = itertools.count()
 
 
 class NetnsUnavailable(RuntimeError):
@@ -299,7 +301,7 @@ class ComposeNetns:
         self.model_dir = model_dir
         self.op_timeout_s = op_timeout_s
         self.seed = seed
-        self.tag = f"psw{os.getpid()}"
+        self.tag = f"psw{os.getpid()}-{next(_INSTANCES)}"  # unique per run and per harness in this process
         self.switch = f"{self.tag}-switch"
         self.ns = {s.name: f"{self.tag}-{s.name}" for s in self.services}
         self.ip = {s.name: f"{NET_PREFIX}.{FIRST_NODE_HOST + k}" for k, s in enumerate(self.services)}

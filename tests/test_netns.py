@@ -151,3 +151,29 @@ def test_a_party_cut_off_mid_run_times_out_naming_it_and_the_next_request_succee
     reply = client.generate(PROMPTS["uav-0"], VOCAB, NEW_TOKENS, REQUEST_TIMEOUT_S)
     assert reply["ok"], f"{reply}\n{h.log_tails()}"
     assert reply["tokens"] == expected["uav-0"]
+
+
+def test_bench_gpt2_netem_times_generation_per_profile(tmp_path):
+    """`privswarm bench gpt2 --netem` through the same harness (its own namespaces), on the tiny shape."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    try:
+        check_permitted()
+    except NetnsUnavailable as exc:
+        pytest.skip(f"network namespaces are not permitted here: {exc}")
+    out = tmp_path / "netem.json"
+    run = subprocess.run([str(Path(sys.executable).parent / "privswarm"), "bench", "gpt2", "--config", "tiny",
+                          "--netem", "lan", "--prompt", "4", "--new-tokens", "2", "--json", str(out)],
+                         capture_output=True, text=True, timeout=300, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-3000:]
+    report = json.loads(out.read_text())
+    (row,) = report["requests"]
+    assert row["profile"] == "lan" and row["rounds"] > 0 and row["seconds"] > 0
+    assert len(row["tokens"]) == 2 and row["tokens_match_plaintext"] == (row["tokens"] == report["plaintext_tokens"])
+    # the tiny shape's random weights: plaintext margin 0.13 at the first step (0.03 at the second)
+    assert row["tokens"][0] == report["plaintext_tokens"][0]
+    assert report["by_profile"]["lan"]["profile"]["delay_ms"] == PROFILES["lan"].delay_ms
+    assert "lan" in run.stdout and "machine:" in run.stdout
