@@ -132,6 +132,7 @@ def _party_program(party: Party, config: str, prompt_len: int, new_tokens: int, 
         "timings": secure.timings,
         "step_rounds": secure.step_rounds,
         "step_cpu": secure.step_cpu,
+        "step_process_cpu": secure.step_process_cpu,
         "by_phase": by_phase,
         "by_op": by_op,
         "tokens": revealed.tolist(),
@@ -219,6 +220,8 @@ def _summarise(config, prompt_len, new_tokens, parties, public, results, plain) 
     full_steps = [n for phase, n in results[0]["step_rounds"][1:-1] if phase == "decode"]
     # CPU seconds of the busiest party: what the protocol costs in compute, apart from waiting and other load.
     cpu = [max(r["step_cpu"][k][1] for r in results) for k in range(len(results[0]["step_cpu"]))]
+    # CPU seconds of the busiest party's whole process (all threads; with in-process parties, all three).
+    pcpu = [max(r["step_process_cpu"][k][1] for r in results) for k in range(len(results[0]["step_process_cpu"]))]
     phases = sorted({k for r in results for k in r["by_phase"]})
     table = {k: {"rounds": results[0]["by_phase"].get(k, {}).get("rounds", 0),
                  "bytes_per_party": [r["by_phase"].get(k, {}).get("bytes", 0) for r in results]} for k in phases}
@@ -246,6 +249,8 @@ def _summarise(config, prompt_len, new_tokens, parties, public, results, plain) 
             "prefill_rounds": results[0]["step_rounds"][0][1],
             "prefill_cpu_s": cpu[0],
             "per_token_cpu_s_median": statistics.median(cpu[1:-1]) if len(cpu) > 2 else None,
+            "prefill_process_cpu_s": pcpu[0],
+            "per_token_process_cpu_s_median": statistics.median(pcpu[1:-1]) if len(pcpu) > 2 else None,
             "rounds_per_token": statistics.median(full_steps) if full_steps else None,
             "per_token_by_op": per_token_ops,
             "total_bytes_all_parties": total,
@@ -271,7 +276,8 @@ def _print(report: dict) -> None:
     per_token = s["per_token_s_median"]
     print(f"secure: prefill {s['prefill_s']:.3f} s ({s['prefill_rounds']} rounds, busiest party's CPU "
           f"{s['prefill_cpu_s']:.3f} s), per generated token {per_token:.3f} s (median, {s['rounds_per_token']} "
-          f"rounds, CPU {s['per_token_cpu_s_median'] or 0:.3f} s), "
+          f"rounds, CPU {s['per_token_cpu_s_median'] or 0:.3f} s; process CPU prefill "
+          f"{s['prefill_process_cpu_s']:.3f} s, per token {s['per_token_process_cpu_s_median'] or 0:.3f} s), "
           f"{s['rounds_total']} rounds, {s['total_bytes_all_parties'] / 1e6:.1f} MB over all parties "
           f"({s['prefill_bytes_all_parties'] / 1e6:.1f} MB in prefill), peak RSS per party "
           f"{', '.join(f'{v:.0f}' for v in s['peak_rss_mb_per_party'])} MB")

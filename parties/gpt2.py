@@ -119,7 +119,11 @@ class SecureGPT2:
     step_rounds: list[tuple[str, int]] = field(default_factory=list, repr=False)
     """(phase, rounds) of the last generate(), one entry per entry of `timings`."""
     step_cpu: list[tuple[str, float]] = field(default_factory=list, repr=False)
-    """(phase, CPU seconds of this party's thread) of the last generate(), one entry per entry of `timings`."""
+    """(phase, CPU seconds of this party's thread) of the last generate(), one entry per entry of `timings`
+    (protocol.parallel branches run on threads of their own and are not counted: see step_process_cpu)."""
+    step_process_cpu: list[tuple[str, float]] = field(default_factory=list, repr=False)
+    """(phase, CPU seconds of the whole process: all threads, incl. the transport's) per entry of `timings`;
+    a party's own figure when it runs in a process of its own."""
     _wte_t: Weight | None = field(default=None, repr=False)
 
     def w(self, name: str) -> Weight:
@@ -244,19 +248,22 @@ class SecureGPT2:
                                 f"{self.shape.n_positions} positions")
         positions, mask = prompt_layout(lengths, total)
         cache = KVCache.empty(self.shape.n_layer)
-        self.timings, self.step_rounds, self.step_cpu = [], [], []
+        self.timings, self.step_rounds, self.step_cpu, self.step_process_cpu = [], [], [], []
         started, rounds, cpu = time.perf_counter(), self.party.meter.total.rounds, time.thread_time()
+        process_cpu = time.process_time()
         with self.party.label("prefill"):
             hidden, mean = _last(*self.blocks_with_mean(self.embed(prompt, positions), mask, cache))
         self.timings.append(("prefill", time.perf_counter() - started))
         self.step_rounds.append(("prefill", self.party.meter.total.rounds - rounds))
         self.step_cpu.append(("prefill", time.thread_time() - cpu))
+        self.step_process_cpu.append(("prefill", time.process_time() - process_cpu))
         keep = mask[:, 0, -1, :]  # (B, T): which key positions are real tokens
         ids: list[AShare] = []
         vocab_index = torch.arange(vocab, dtype=RING_DTYPE)
         finished = None
         for step in range(max_new_tokens):
             started, rounds, cpu = time.perf_counter(), self.party.meter.total.rounds, time.thread_time()
+            process_cpu = time.process_time()
             with self.party.label("decode"):
                 logits = self.lm_head(hidden, mean)
                 with self.party.label("argmax"):
@@ -277,6 +284,7 @@ class SecureGPT2:
             self.timings.append(("decode", time.perf_counter() - started))
             self.step_rounds.append(("decode", self.party.meter.total.rounds - rounds))
             self.step_cpu.append(("decode", time.thread_time() - cpu))
+            self.step_process_cpu.append(("decode", time.process_time() - process_cpu))
             if stop:
                 break
         return cat(ids, dim=1)
