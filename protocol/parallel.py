@@ -138,11 +138,16 @@ def run_parallel(party: Party, *fns: Callable[[], Any]) -> list[Any]:
                 _merged_exchange(real, live)
         return [br.result for br in branches]
     finally:
-        meter._stack = base_stack
-        del party.exchange
+        # Unwind each unfinished branch alone, on its own label stack: released together onto the caller's
+        # stack, their label exits popped the caller's labels, and a peer's timeout inside a branch reached
+        # the caller as "IndexError: pop from empty list" instead of naming the peer.
         for br in branches:
             if not br.done:
                 br.abort = True
+                meter._stack = br.stack
                 br.go.release()
+                br.paused.acquire()
+        meter._stack = base_stack
+        del party.exchange
         for t in threads:
             t.join()
