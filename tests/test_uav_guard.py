@@ -409,3 +409,21 @@ def test_an_inspection_behind_a_tower_goes_round_it():
     gap = geo.box_signed_distance(dense[:, :2], (BUILDING.x, BUILDING.y), (BUILDING.size_x / 2, BUILDING.size_y / 2))
     assert gap.min() >= gd.BUILDING_MARGIN_M and np.allclose(pts[-1], [30, 80, -15])
     assert refusal("Move to position (30, 80, -25) at 5 m/s", vehicle=me, others={}) is Reason.INTO_BUILDING
+
+
+def test_landing_on_a_road_is_refused_and_elsewhere_approved():
+    """urban-4's car-2 drives y = 45 from x = 30 to 75 and back: a UAV that landed on it (a plaintext run, 5 m
+    short of its pad) was driven over every lap."""
+    from scenarios.scenario import load_scenario
+
+    sc = load_scenario("urban-4")
+    lanes = gd.traffic_lanes(sc)
+    assert {lane.name for lane in lanes} == {"car-1", "car-2"}  # the crossing aircraft flies at 40 m
+    over_road = gd.VehicleState(0, (35.5, 45.1, -10.0), battery_pct=60.0)
+    assert refusal("Land", vehicle=over_road, lanes=lanes) is Reason.UNSAFE_LANDING
+    beside = gd.VehicleState(0, (35.5, 45.0 + 6.0, -10.0), battery_pct=60.0)  # clear of the 3.75 m margin
+    assert gd.evaluate("Land", ctx(vehicle=beside, lanes=lanes)).approved
+    assert gd.evaluate("Land", ctx(vehicle=over_road)).approved  # no lanes known: no rule
+    for i, home in enumerate(sc.swarm.homes):  # every pad is a landing spot
+        on_pad = gd.VehicleState(i, (home[0], home[1], -5.0), battery_pct=60.0)
+        assert gd.evaluate("Land", ctx(vehicle=on_pad, lanes=lanes)).approved

@@ -29,7 +29,7 @@ import yaml
 
 from scenarios.expert import expert_command
 from scenarios.mission_state import Phase
-from scenarios.scenario import parse_scenario
+from scenarios.scenario import load_scenario, parse_scenario
 from uav_node import commands as c
 from uav_node import geometry as geo
 from uav_node.captioner import TelemetryCaptioner, observation_state
@@ -756,3 +756,26 @@ def test_secure_node_gets_the_plaintext_models_command_and_parties_never_see_the
     t = cycles[0]["timings_ms"]
     print(f"\nsecure cycle 1 ({cycles[0]['prompt_tokens']} prompt tokens, {cycles[0]['generated_tokens']} generated): "
           + ", ".join(f"{k} {v:.1f} ms" for k, v in t.items()) + f"; upload bytes {cycles[0]['upload_bytes']}")
+
+
+def test_a_landing_refused_over_a_road_sends_the_uav_home(tmp_path):
+    """The model asked to land over urban-4's car-2 road (a four-node plaintext run: the UAV was then driven over
+    every lap): the guard refuses it and the node sends the UAV home, whose pad is clear of traffic."""
+    from uav_node.captioner import TelemetryCaptioner as Captioner
+    from uav_node.guard import MissionLimits, SafetyGuard
+    from uav_node.node import Executor, NodeConfig, UavNode
+
+    sc = load_scenario("urban-4")
+    node = UavNode(NodeConfig(scenario="urban-4", key_dir=tmp_path, source="expert"), 0)
+    node.scenario, node.mission = sc, Mission(sc, 0)
+    node.limits, node.captioner, node.guard = MissionLimits.from_scenario(sc), Captioner(), SafetyGuard()
+    home = sc.swarm.homes[0]
+    node.client = _FakeVehicle((home[0], home[1], 0.0))
+    node.executor = Executor(node.client, node.clock, node.snapshot)
+    node.client.fly((35.5, 45.1, -10.0), 3000)
+    node.mission.command_completed(c.TakeOff(altitude_m=sc.mission.altitude))
+    node.source = _Script(["Land"])
+    r = node.run_cycle()
+    assert r["decision"] == "refused" and r["refusal_reason"] == "unsafe_landing", r
+    assert r["failsafe"] == "unsafe_landing_return" and node.client.calls[-1] == "rtl", r
+    assert node.client.calls.count("land") == 0

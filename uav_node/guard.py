@@ -97,6 +97,7 @@ class Reason(str, Enum):
     PATH_CROSSES_NFZ = "path_crosses_nfz"  # the path to an allowed target enters a zone
     INTO_BUILDING = "into_building"
     TOO_CLOSE_TO_UAV = "too_close_to_uav"
+    UNSAFE_LANDING = "unsafe_landing"  # a landing on a ground vehicle's road (the node then sends the UAV home)
 
 
 class Action(str, Enum):
@@ -222,6 +223,7 @@ class GuardContext:
     swarm_size: int = 1
     formation: geo.FormationLayout | None = None  # the formation in force (the last SetFormation or the plan)
     obstacle: ObstacleEstimate | None = None  # the obstacle ahead, for a detour
+    lanes: Sequence[TrafficLane] = ()  # where ground vehicles drive (the map's roads): no landing there
 
     @classmethod
     def from_scenario(cls, scenario: Scenario, vehicle: VehicleState, others: Mapping[int, Vec3] | None = None,
@@ -231,7 +233,43 @@ class GuardContext:
         if formation is None and scenario.mission.formation is not None:
             formation = geo.FormationLayout.of(scenario.mission.formation)
         return cls(vehicle, limits or MissionLimits.from_scenario(scenario), tuple(scenario.no_fly_zones),
-                   tuple(scenario.buildings), dict(others or {}), scenario.swarm.size, formation, obstacle)
+                   tuple(scenario.buildings), dict(others or {}), scenario.swarm.size, formation, obstacle,
+                   traffic_lanes(scenario))
+
+
+@dataclass(frozen=True)
+class TrafficLane:
+    """A ground vehicle's path on the map, and how far from it the ground is not a landing spot."""
+
+    name: str
+    points: tuple[tuple[float, float], ...]  # (x, y) polyline, closed for a looping path
+    clearance_m: float
+
+    def distance(self, x: float, y: float) -> float:
+        p = np.array([x, y])
+        best = math.inf
+        for a, b in zip(self.points, self.points[1:], strict=False):
+            a_, ab = np.asarray(a), np.asarray(b) - np.asarray(a)
+            t = 0.0 if not ab.any() else float(np.clip((p - a_) @ ab / (ab @ ab), 0.0, 1.0))
+            best = min(best, float(np.linalg.norm(p - (a_ + t * ab))))
+        return best
+
+
+def traffic_lanes(scenario: Scenario) -> tuple[TrafficLane, ...]:
+    """The scenario's ground traffic (moving obstacles that come down to a landed UAV's height) as lanes whose
+    clearance is the vehicle's half-length plus the pads' clearance (scenario.PAD_CLEARANCE_M): the same rule
+    the scenario applies to the home pads, so a UAV lands only where nothing drives over it."""
+    from scenarios.scenario import PAD_CLEARANCE_M, PAD_LOW_M
+
+    lanes = []
+    for o in scenario.dynamic_obstacles:
+        length, width, height = o.box_size
+        if min(-p[2] for p in o.path) - height / 2 > PAD_LOW_M:
+            continue
+        pts = [(float(p[0]), float(p[1])) for p in o.path] + ([(float(o.path[0][0]), float(o.path[0][1]))]
+                                                              if o.loop else [])
+        lanes.append(TrafficLane(o.name, tuple(pts), max(length, width) / 2 + PAD_CLEARANCE_M))
+    return tuple(lanes)
 
 
 @dataclass(frozen=True)
@@ -361,6 +399,11 @@ def _plan(cmd: c._Command, ctx: GuardContext) -> Plan:
     cruise = lim.plan_speed_ms
 
     if isinstance(cmd, c.Land):
+        for lane in ctx.lanes:
+            d = lane.distance(pos[0], pos[1])
+            if d < lane.clearance_m:
+                raise _Refused(Reason.UNSAFE_LANDING, f"the ground below is {lane.name}'s road ({d:.1f} m from it, "
+                                                      f"{lane.clearance_m:g} m needed): land at home instead")
         return Plan(cmd, Action.LAND, (Waypoint(pos[0], pos[1], 0.0, None),))
     if isinstance(cmd, c.Hold):
         return Plan(cmd, Action.HOLD, (Waypoint(*pos, None),), hold_s=cmd.duration_s)

@@ -687,7 +687,7 @@ class UavNode:
         from scenarios.scenario import DEFAULT_OBSTACLE_SIZE_M
         from scenarios.scenario import ObstacleKind as ScKind
         from uav_node.captioner import AHEAD_RAY, HIT_MATCH_M
-        from uav_node.guard import GuardContext, ObstacleEstimate, VehicleState
+        from uav_node.guard import GuardContext, ObstacleEstimate, VehicleState, traffic_lanes
 
         vs = VehicleState(index=self.uav_id, position=v.position, velocity=v.velocity, battery_pct=v.battery_pct,
                           home=self.mission.home, yaw_deg=v.yaw_deg, landed=v.landed)
@@ -709,7 +709,7 @@ class UavNode:
         formation = None if self.mission.going_home else (self.formation_in_force or self.mission.formation)
         return GuardContext(vs, self.limits, tuple(self.scenario.no_fly_zones), tuple(self.scenario.buildings),
                             {k: tuple(p.position) for k, p in peers.items()}, self.scenario.swarm.size, formation,
-                            obstacle)
+                            obstacle, traffic_lanes(self.scenario))
 
     def _call_source(self, caption: str, state):
         """Run the source in a worker thread, so a stop signal is not held up by a long secure call."""
@@ -859,8 +859,8 @@ class UavNode:
                     log.info("uav-%d cycle %d: %s", self.uav_id, self.cycle, n)
             else:
                 rec.update(decision="refused", refusal_reason=verdict.reason.value, refusal_detail=verdict.detail)
-                if verdict.reason is Reason.LOW_BATTERY and v.airborne:
-                    self._low_battery_return(v, peers, obs, rec)
+                if verdict.reason in (Reason.LOW_BATTERY, Reason.UNSAFE_LANDING) and v.airborne:
+                    self._failsafe_return(v, peers, obs, rec, verdict.reason.value)
                 else:
                     rec["mavlink"] = self.executor.hold(v.airborne, self.cycle)
                 timings["mavlink_send"] = (time.perf_counter() - t) * 1e3
@@ -868,10 +868,11 @@ class UavNode:
         rec["timings_ms"] = {k: _r(x) for k, x in timings.items()}
         return rec
 
-    def _low_battery_return(self, v, peers, obs, rec: dict) -> None:
-        """A command refused below the return reserve: the vehicle goes home on its own, through the guard (PX4's
-        battery failsafe, COM_LOW_BAT_ACT = Return at BAT_LOW_THR); a model that keeps missing the low-battery rule
-        would otherwise hold the UAV in the air until the pack is flat."""
+    def _failsafe_return(self, v, peers, obs, rec: dict, why: str) -> None:
+        """A command refused below the return reserve, or a landing refused over a road: the vehicle goes home on
+        its own, through the guard (PX4's battery failsafe, COM_LOW_BAT_ACT = Return at BAT_LOW_THR; its home pad
+        is clear of traffic). A model that keeps missing the low-battery rule would otherwise hold the UAV in the
+        air until the pack is flat; one that keeps asking to land would hover over the road."""
         from uav_node import commands as cmds
         from uav_node.guard import Plan
 
@@ -879,15 +880,15 @@ class UavNode:
         text = cmds.render(home)
         going = self.executor.continuing(text)
         if going is not None:  # already on its way home: carry on
-            rec.update(failsafe="low_battery_return", kept=text, mavlink=[])
+            rec.update(failsafe=f"{why}_return", kept=text, mavlink=[])
             return
         verdict = self.guard.check(home, self._guard_context(v, peers, obs))
         if not isinstance(verdict, Plan):
-            rec.update(failsafe="low_battery_hold", failsafe_refusal=verdict.reason.value,
+            rec.update(failsafe=f"{why}_hold", failsafe_refusal=verdict.reason.value,
                        mavlink=self.executor.hold(v.airborne, self.cycle))
             return
         ex = self.executor.execute(verdict, text, self.cycle, v)
-        rec.update(failsafe="low_battery_return", action=verdict.action.value, mavlink=ex.results,
+        rec.update(failsafe=f"{why}_return", action=verdict.action.value, mavlink=ex.results,
                    mavlink_failed=ex.failed)
         for note in (self.mission.command_started(home, v.airborne) if ex.failed is None else []):
             rec.setdefault("mission_notes", []).append(note)
