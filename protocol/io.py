@@ -10,9 +10,11 @@ component 0 = PRG(seed0), component 1 = PRG(seed1), component 2 = x - c0 - c1.
 instead of 48n for sending every party both of its components.
 
 Boolean client input (`client_share_bits`, for 0/1 tensors such as a prompt's one-hot): the same
-scheme over XOR with bit-packed components, so parties 1 and 2 receive 16 + n/8 bytes instead of
-16 + 8n; the parties turn it into an arithmetic share with one B2A (2 rounds, party to party):
-a 64-token prompt over a 2048-token vocabulary uploads 16 KiB per party instead of 1 MiB.
+scheme over XOR with bit-packed components, and component 2 is uploaded once, to party 1, which
+relays it to party 2 (who is entitled to it) in one party-to-party round:
+  party 0 receives seed0 + seed1 = 32 bytes, party 1 seed1 + c2 = 16 + n/8 bytes, party 2 seed0 = 16 bytes;
+then the parties turn it into an arithmetic share with one B2A (2 rounds). A 64-token prompt over a
+2048-token vocabulary uploads 16,448 bytes in all (plus headers) instead of 2 MiB.
 """
 
 from __future__ import annotations
@@ -144,8 +146,20 @@ def client_share_bits(bits, session_id: bytes, input_id: int) -> list[ClientInpu
     return [
         ClientInput(input_id, shape, 0, {0: seed0, 1: seed1}, None, "bits"),
         ClientInput(input_id, shape, 0, {1: seed1}, (2, packed), "bits"),
-        ClientInput(input_id, shape, 0, {0: seed0}, (2, packed), "bits"),
+        ClientInput(input_id, shape, 0, {0: seed0}, None, "bits"),  # c2 comes from party 1 (RELAYED_BY)
     ]
+
+
+RELAYED_COMPONENT = 2  # a boolean client input's full component, uploaded once to RELAYED_BY
+RELAYED_BY = 1  # party 1 holds components 1 and 2 and forwards component 2 ...
+RELAYED_TO = 2  # ... to party 2, which holds components 2 and 0
+
+
+def own_upload_components(party: int, kind: str) -> set[int]:
+    """The components a client uploads to `party` (as seeds or in full): both of its own, except that for a
+    boolean input party 2 gets component 2 from party 1 instead."""
+    own = {party, (party + 1) % 3}
+    return own - {RELAYED_COMPONENT} if kind == "bits" and party == RELAYED_TO else own
 
 
 def receive_client_input(
@@ -170,7 +184,7 @@ def receive_client_bits(
     if msg.kind != "bits" or msg.shape != shape or msg.input_id != input_id:
         raise ShareError(f"client input {msg.input_id} of shape {msg.shape} does not match "
                          f"the expected boolean input {input_id} of shape {shape}")
-    own = {party.index, (party.index + 1) % 3}
+    own = own_upload_components(party.index, "bits")
     comps: dict[int, torch.Tensor] = {}
     for comp, seed in msg.seeds.items():
         if comp not in own or not isinstance(seed, bytes) or len(seed) != KEY_BYTES:
@@ -186,6 +200,18 @@ def receive_client_bits(
         comps[comp] = plane_to_bits(packed, count).reshape(shape)
     if set(comps) != own:
         raise ShareError("client input lacks a component this party must hold")
+    # The relay round (every party takes part, so rounds stay in lock-step): party 1 -> party 2, component 2.
+    receiver = RELAYED_TO
+    nbytes = packed_bytes(shape)
+    with party.label("relay"):
+        got = party.exchange(
+            {receiver: msg.component[1]} if party.index == RELAYED_BY else {},
+            {RELAYED_BY: ((nbytes,), torch.uint8)} if party.index == receiver else {})
+    if party.index == receiver:
+        count = 1
+        for d in shape:
+            count *= int(d)
+        comps[RELAYED_COMPONENT] = plane_to_bits(got[RELAYED_BY], count).reshape(shape)
     return BShare(party, comps[party.index], comps[(party.index + 1) % 3])
 
 

@@ -190,7 +190,6 @@ def decode_request(data: bytes, party: int) -> tuple[RequestHeader, list[ClientI
     header, rest = _unpack(b"PSRQ", data, RequestHeader)
     if len(header.parts) != len(header.inputs):
         raise MessageError("request lists a different number of parts and inputs")
-    own = {party, (party + 1) % 3}
     n_frames = sum(1 for p in header.parts if p.full_component is not None)
     frames = _split_frames(rest, n_frames)
     request_id = bytes.fromhex(header.request_id)
@@ -198,6 +197,7 @@ def decode_request(data: bytes, party: int) -> tuple[RequestHeader, list[ClientI
     for idx, (spec, part) in enumerate(zip(header.inputs, header.parts, strict=True)):
         seeds = {int(c): bytes.fromhex(s) for c, s in part.seeds.items()}
         comps = set(seeds) | ({part.full_component} if part.full_component is not None else set())
+        own = io.own_upload_components(party, spec.kind)
         if comps != own or (part.full_component is not None and part.full_component in seeds):
             raise MessageError(f"input '{spec.name}' does not carry exactly this party's two components")
         if any(len(s) != KEY_BYTES for s in seeds.values()):

@@ -79,9 +79,11 @@ def test_short_secure_mission_writes_a_consistent_report(tmp_path):
         assert row["decision_ms"] == pytest.approx(sum(row["latency_ms"].values()), abs=0.01)
         assert row["latency_ms"]["mpc_decode"] > 0 and row["latency_ms"]["mpc_prefill"] > 0
         assert len(row["upload_bytes"]) == 3 and min(row["upload_bytes"]) > 0
-        # the prompt's one-hot goes bit-packed: 2 x 16-byte seeds to party 0, a seed + T*V/8 bytes to 1 and 2
+        # the prompt's one-hot goes bit-packed, once: a seed + T*V/8 bytes to party 1 (which relays the component
+        # to party 2), seeds only to parties 0 and 2
         packed = (row["prompt_tokens"] * 2048 + 7) // 8
-        assert packed < row["upload_bytes"][1] < packed + 2048 and row["upload_bytes"][0] < 2048
+        assert packed < row["upload_bytes"][1] < packed + 2048
+        assert row["upload_bytes"][0] < 2048 and row["upload_bytes"][2] < 2048
     # Per-phase bytes add up to the totals: rows -> mission totals, and each batch's phases -> its total.
     for p in range(3):
         total = sum(row["mpc_bytes"][str(p)]["total"] for row in rows)

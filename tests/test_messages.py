@@ -131,7 +131,8 @@ def test_boolean_input_with_a_ring_sized_component_is_refused():
     request_id = os.urandom(16)
     bits = io.client_share_bits(onehot, request_id, 0)
     ring_parts = io.client_share(onehot.to(torch.int64), request_id, 0, frac=0)
-    forged = [dataclasses.replace(bits[p], component=ring_parts[p].component) for p in range(3)]
+    forged = [dataclasses.replace(bits[p], component=ring_parts[p].component if p == 1 else bits[p].component)
+              for p in range(3)]
     data = messages.encode_request(deployment=DEPLOYMENT, client="uav-1", request_id=request_id,
                                    program="gpt2.generate", params={}, inputs=[("prompt", forged)], party=1)
     with pytest.raises(FrameError):

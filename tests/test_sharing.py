@@ -350,7 +350,7 @@ def test_boolean_client_upload_is_bit_packed():
     shape = (1, 64, 2048)  # a 64-token prompt over the command model's vocabulary
     onehot = torch.nn.functional.one_hot(torch.arange(64).reshape(1, 64), 2048)
     msgs = io.client_share_bits(onehot, new_session_id(), input_id=0)
-    assert [m.upload_bytes() for m in msgs] == [32, 16 + 16384, 16 + 16384]
+    assert [m.upload_bytes() for m in msgs] == [32, 16 + 16384, 16]  # party 1 relays c2 to party 2
     assert all(m.kind == "bits" and m.shape == shape for m in msgs)
     # party 1's component alone is uniformly random bits, not the one-hot
     comp = msgs[1].component[1]

@@ -131,7 +131,8 @@ class MpcClient:
 def generate(client: MpcClient, token_ids: list[int], vocab_size: int, max_new_tokens: int,
              eos_id: int | None = None, timeout_s: float = 600.0) -> list[int]:
     """Secure greedy generation on the deployment's shared model: the prompt is shared at the source as a
-    bit-packed boolean one-hot (T * V / 8 bytes to each of parties 1 and 2, 32 bytes of seeds to party 0),
+    bit-packed boolean one-hot (T * V / 8 bytes + a seed to party 1, which relays that component to party 2;
+    seeds only to parties 0 and 2),
     and only this client reconstructs the generated token ids (truncated after eos_id, if given)."""
     if not token_ids or any(not 0 <= t < vocab_size for t in token_ids):
         raise ValueError("token ids must be non-empty and inside the vocabulary")
