@@ -424,6 +424,7 @@ class PartyDaemon:
             for pub in self._ctl_pubs.values():
                 pub.put(order)
             self._run_batch(session_id, batch)
+            sched.batch_finished()
 
     # -- secure computation ----------------------------------------------------------
     def _run_batch(self, session_id: bytes, request_ids: list[str]) -> None:

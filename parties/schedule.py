@@ -41,6 +41,7 @@ class Scheduler:
         self._ready: OrderedDict[str, float] = OrderedDict()  # request id -> when it became ready
         self._rejected: list[tuple[str, str]] = []
         self._done: set[str] = set()
+        self._last_finished = -float("inf")
 
     def note(self, party: int, request_id: str, digest: str, now: float | None = None) -> None:
         """Party `party` holds a valid part of `request_id` with this public digest."""
@@ -70,14 +71,22 @@ class Scheduler:
                 missing = sorted(set(range(NUM_PARTIES)) - set(entry.digests))
                 self._reject(request_id, f"parties {missing} did not receive this request in time")
 
+    def batch_finished(self, now: float | None = None) -> None:
+        """The leader's last session ended: the clients it served ask again within moments."""
+        self._last_finished = time.monotonic() if now is None else now
+
     def next_batch(self, now: float | None = None) -> list[str]:
-        """The next requests to run together: up to max_batch, once the oldest ready one has
-        waited batch_window_s (so requests of a swarm arriving together share one session)."""
+        """The next requests to run together: up to max_batch, once the oldest ready one has waited
+        batch_window_s, counted from when it became ready or the last session ended, whichever is later.
+
+        So requests of a swarm arriving together share one session, and a request that became ready while
+        a session ran waits for that session's clients to ask again: otherwise a swarm splits into two
+        batches that take turns (one ready during the other's session), each paying a session's rounds."""
         if not self._ready:
             return []
         now = time.monotonic() if now is None else now
-        oldest = next(iter(self._ready.values()))
-        if len(self._ready) < self.max_batch and now - oldest < self.batch_window_s:
+        since = max(next(iter(self._ready.values())), self._last_finished)
+        if len(self._ready) < self.max_batch and now - since < self.batch_window_s:
             return []
         batch = []
         while self._ready and len(batch) < self.max_batch:

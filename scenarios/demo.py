@@ -36,10 +36,11 @@ from scenarios.supervisor import Child, Supervisor
 PARTY_SCRIPTS = {0: "operator-station", 1: "operator-station", 2: "compute-server"}
 PARTY_NAMES = {0: "operator-station-0", 1: "operator-station-1", 2: "compute-server"}
 STARTUP_TIMEOUT_S = 120.0  # parties load and check their weight shares; on 2 busy cores this took up to ~20 s
-BATCH_WINDOW_S = 0.25
-"""How long the leader holds a ready request for the other UAVs' to join its batch: nodes that got their
-previous command from the same batch ask again within a few ms of each other, and one batch costs barely
-more rounds than one request (parties.generation.run_batched)."""
+BATCH_WINDOW_S = 0.5
+"""How long the leader holds a ready request for the other UAVs' to join its batch, counted from when it
+became ready or the last session ended (parties.schedule): nodes served by one session ask again within
+~0.1 s of its results (reconstruct, guard, MAVLink, the next caption), and one batch costs the same rounds
+as one request (parties.generation.run_batched)."""
 SIM_DURATION_S = 3600.0  # the simulator's own limit; the nodes end the mission well before it
 GENERATION_TIMEOUT_S = 600.0  # per secure call (uav_node.node PartySettings.timeout_s)
 OP_TIMEOUT_S = 60.0  # parties' per-op peer timeout: a dead party fails its batch within this

@@ -59,3 +59,20 @@ def test_batch_window_holds_a_lone_request_until_others_join_or_time_passes():
         for p in range(3):
             s.note(p, rid, "d", now=2.0)
     assert s.next_batch(now=2.0) == ["c", "d", "e"]  # a full batch does not wait
+
+
+def test_a_request_ready_during_a_session_waits_for_that_sessions_clients():
+    s = Scheduler(max_batch=4, batch_window_s=0.5)
+    for p in range(3):
+        s.note(p, "d", "x", now=10.0)  # ready while a session of a, b, c ran (10.0 .. 30.0)
+    s.batch_finished(now=30.0)
+    assert s.next_batch(now=30.1) == []  # waited 20 s already, but the session's clients are about to ask
+    for rid in ("a2", "b2", "c2"):
+        for p in range(3):
+            s.note(p, rid, "x", now=30.2)
+    assert s.next_batch(now=30.2) == ["d", "a2", "b2", "c2"]  # full: no wait
+    for p in range(3):
+        s.note(p, "e", "x", now=31.0)
+    s.batch_finished(now=50.0)
+    assert s.next_batch(now=50.2) == []
+    assert s.next_batch(now=50.6) == ["e"]  # nobody else came within the window
