@@ -439,7 +439,9 @@ def run_metrics(run, *, plaintext_check: bool, model_dir: Path | None, cpu_watts
             row["parsed"] or row["decision"] in ("refused", "source_error", "stopped", "observation_error")
             and (row["refusal_reason"] or row["error_type"] or row["decision"] != "refused") for row in rows),
         "latency_ms": latency,
-        "decision_ms": _summary([row["decision_ms"] for row in rows if row["decision"] != "source_error"]),
+        # a cycle cut short by the source failing or by a stop signal sent no command: not a decision latency
+        "decision_ms": _summary([row["decision_ms"] for row in rows
+                                 if row["decision"] not in ("source_error", "stopped")]),
         "caption_chars": _summary([row["caption_chars"] for row in rows if row["caption_chars"] is not None]),
         "prompt_tokens": _summary([row["prompt_tokens"] for row in rows if row["prompt_tokens"] is not None]),
         "rounds_per_batch": _summary([row["rounds"] for row in rows if row.get("rounds") is not None]),
