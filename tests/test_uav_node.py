@@ -779,3 +779,32 @@ def test_a_landing_refused_over_a_road_sends_the_uav_home(tmp_path):
     assert r["decision"] == "refused" and r["refusal_reason"] == "unsafe_landing", r
     assert r["failsafe"] == "unsafe_landing_return" and node.client.calls[-1] == "rtl", r
     assert node.client.calls.count("land") == 0
+
+
+def test_a_command_is_judged_and_flown_from_where_the_vehicle_is_when_it_arrives(tmp_path):
+    """A secure command takes tens of seconds; meanwhile the vehicle flew on. A plan laid from the position at the
+    caption sent a UAV of a secure urban-4 demo back along a path nobody checked, into the mast M1."""
+    from uav_node.captioner import TelemetryCaptioner as Captioner
+    from uav_node.guard import MissionLimits, SafetyGuard
+    from uav_node.node import Executor, NodeConfig, UavNode
+
+    sc = parse_scenario(short_scenario())
+    node = UavNode(NodeConfig(scenario="urban-2", key_dir=tmp_path, source="expert"), 0)
+    node.scenario, node.mission = sc, Mission(sc, 0)
+    node.limits, node.captioner, node.guard = MissionLimits.from_scenario(sc), Captioner(), SafetyGuard()
+    node.client = _FakeVehicle((5.0, 38.0, 0.0))
+    node.executor = Executor(node.client, node.clock, node.snapshot)
+    node.client.fly((5.0, 38.0, -ALT), 3000)
+    node.mission.command_completed(c.TakeOff(altitude_m=ALT))
+    moved = (12.0, 40.0, -ALT)
+
+    class Slow(_Script):
+        def command(self, caption, state):
+            node.client.fly(moved, 28000)  # 25 s later the vehicle is elsewhere
+            return super().command(caption, state)
+
+    node.source = Slow([f"Climb to {c.fmt(ALT + 5)} m altitude to clear obstacle"])
+    r = node.run_cycle()
+    assert r["position"] == [5.0, 38.0, -ALT]  # what the caption described
+    assert r["decision"] == "approved" and r["judged_at"]["position"] == list(moved), (r.get("refusal_reason"), r.get("refusal_detail"))
+    assert r["plan_waypoints"] == [[moved[0], moved[1], -(ALT + 5)]]  # straight up from where it is now

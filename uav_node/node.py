@@ -842,6 +842,11 @@ class UavNode:
                        yielding_to=going.yielding_to)
         else:
             t = time.perf_counter()
+            # Judge and fly from where the vehicle and the others are now, not where they were at the caption: a
+            # secure command takes tens of seconds, and a plan laid from the old position sent a UAV back along
+            # an unchecked path (urban-4, secure demo: from its inspection point into the mast M1).
+            v, peers = self._fresh_state(v, peers)
+            rec["judged_at"] = {"t_vehicle": _r(v.t, 3), "position": [_r(x, 2) for x in v.position]}
             verdict = self.guard.check(parse_error if cmd is None else cmd, self._guard_context(v, peers, obs))
             timings["guard"] = (time.perf_counter() - t) * 1e3
             t = time.perf_counter()
@@ -867,6 +872,12 @@ class UavNode:
         timings["cycle"] = (time.perf_counter() - t_cycle) * 1e3
         rec["timings_ms"] = {k: _r(x) for k, x in timings.items()}
         return rec
+
+    def _fresh_state(self, v, peers):
+        """This vehicle's telemetry and the others' beacons as of now (the cycle's own if none is newer)."""
+        now = self.snapshot()
+        fresh_peers = self.swarm.peer_states() if self.swarm is not None else peers
+        return (v if now is None else now), fresh_peers
 
     def _failsafe_return(self, v, peers, obs, rec: dict, why: str) -> None:
         """A command refused below the return reserve, or a landing refused over a road: the vehicle goes home on
