@@ -806,5 +806,6 @@ def test_a_command_is_judged_and_flown_from_where_the_vehicle_is_when_it_arrives
     node.source = Slow([f"Climb to {c.fmt(ALT + 5)} m altitude to clear obstacle"])
     r = node.run_cycle()
     assert r["position"] == [5.0, 38.0, -ALT]  # what the caption described
-    assert r["decision"] == "approved" and r["judged_at"]["position"] == list(moved), (r.get("refusal_reason"), r.get("refusal_detail"))
+    assert r["decision"] == "approved", (r.get("refusal_reason"), r.get("refusal_detail"))
+    assert r["judged_at"]["position"] == list(moved)
     assert r["plan_waypoints"] == [[moved[0], moved[1], -(ALT + 5)]]  # straight up from where it is now
