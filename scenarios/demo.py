@@ -31,6 +31,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from protocol.bench_processes import free_addresses
 from scenarios.supervisor import Child, Supervisor
 
 PARTY_SCRIPTS = {0: "operator-station", 1: "operator-station", 2: "compute-server"}
@@ -95,19 +96,6 @@ def script(name: str) -> str:
     if found is None:
         raise DemoError(f"console script {name!r} is not installed (pip install -e .)")
     return found
-
-
-def free_tcp_addresses(n: int, host: str = "127.0.0.1") -> list[str]:
-    socks = []
-    try:
-        for _ in range(n):
-            s = socket.socket()
-            s.bind((host, 0))
-            socks.append(s)
-        return [f"{host}:{s.getsockname()[1]}" for s in socks]
-    finally:
-        for s in socks:
-            s.close()
 
 
 def free_udp_base(n: int, host: str = "127.0.0.1") -> int:
@@ -289,7 +277,7 @@ def run_mission(settings: DemoSettings, run_dir: Path, work: Path, *, seed: int 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     secure = settings.source == "secure"
     try:
-        addresses = free_tcp_addresses(3)
+        addresses = free_addresses(3)
         if secure:
             party_cfg = {"deployment": "demo", "party": 0, "addresses": addresses,
                          "batch_window_s": settings.batch_window_s, "op_timeout_s": OP_TIMEOUT_S,

@@ -25,16 +25,14 @@ import argparse
 import collections
 import json
 import os
-import random
 import re
-import shutil
 import signal
-import socket
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
+
+from scenarios.demo import free_udp_base, script
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_WALL_S = 900.0  # four nodes of a 100 m block mission take ~4-6 min of real time; room for a slow model
@@ -46,28 +44,8 @@ def _env() -> dict[str, str]:
     return dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
 
 
-def _script(name: str) -> str:
-    here = Path(sys.executable).parent / name
-    return str(here) if here.exists() else shutil.which(name) or name
-
-
-def _free_udp_base(n: int) -> int:
-    rng = random.Random()
-    for _ in range(200):
-        base = rng.randrange(20000, 60000)
-        socks = []
-        try:
-            for k in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + k))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free UDP port range")
+_script = script  # the demo's helpers: an installed console script, a free UDP port range
+_free_udp_base = free_udp_base
 
 
 def _stop(proc: subprocess.Popen, sig: int) -> int:

@@ -17,9 +17,7 @@ import os
 import random
 import shutil
 import signal
-import socket
 import subprocess
-import sys
 import time
 from importlib import resources
 from pathlib import Path
@@ -27,6 +25,7 @@ from pathlib import Path
 import pytest
 import yaml
 
+from scenarios.demo import free_udp_base, script
 from scenarios.expert import expert_command
 from scenarios.mission_state import Phase
 from scenarios.scenario import load_scenario, parse_scenario
@@ -56,29 +55,8 @@ def _env() -> dict[str, str]:
     return dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
 
 
-def _script(name: str) -> str:
-    here = Path(sys.executable).parent / name
-    return str(here) if here.exists() else shutil.which(name) or name
-
-
-def _free_udp_base(n: int) -> int:
-    """A port p with p .. p + n - 1 free for UDP on 127.0.0.1 (checked now; tests bind them right after)."""
-    rng = random.Random()
-    for _ in range(200):
-        base = rng.randrange(20000, 60000)
-        socks = []
-        try:
-            for k in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + k))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free UDP port range")
+_script = script  # the demo's helpers: an installed console script, a free UDP port range
+_free_udp_base = free_udp_base
 
 
 def _stop(proc: subprocess.Popen, sig: int = signal.SIGTERM, timeout: float = 15.0) -> int:
