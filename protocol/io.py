@@ -20,6 +20,7 @@ then the parties turn it into an arithmetic share with one B2A (2 rounds). A 64-
 from __future__ import annotations
 
 import hashlib
+import math
 from dataclasses import dataclass
 
 import torch
@@ -173,6 +174,27 @@ def receive_client_input(
     return receive_client_share(party, msg, shape, input_id, nonce_id)
 
 
+def _client_components(msg: ClientInput, own: set[int], expand, take_component) -> dict[int, torch.Tensor]:
+    """The components a client's message gives this party: its seeds expanded, its sent component checked.
+
+    Exactly the components in `own` must arrive, each once; `expand(comp, seed)` and `take_component(tensor)`
+    are the kind-specific parts (`take_component` raises ShareError on a wrong dtype or shape).
+    """
+    comps: dict[int, torch.Tensor] = {}
+    for comp, seed in msg.seeds.items():
+        if comp not in own or not isinstance(seed, bytes) or len(seed) != KEY_BYTES:
+            raise ShareError("client input carries a malformed or misaddressed seed")
+        comps[comp] = expand(comp, seed)
+    if msg.component is not None:
+        comp, tensor = msg.component
+        if comp not in own or comp in comps:
+            raise ShareError("client input carries a malformed or misaddressed component")
+        comps[comp] = take_component(tensor)
+    if set(comps) != own:
+        raise ShareError("client input lacks a component this party must hold")
+    return comps
+
+
 def receive_client_bits(
     party: Party, msg: ClientInput, shape, input_id: int, nonce_id: bytes | None = None
 ) -> BShare:
@@ -184,22 +206,15 @@ def receive_client_bits(
     if msg.kind != "bits" or msg.shape != shape or msg.input_id != input_id:
         raise ShareError(f"client input {msg.input_id} of shape {msg.shape} does not match "
                          f"the expected boolean input {input_id} of shape {shape}")
-    own = own_upload_components(party.index, "bits")
-    comps: dict[int, torch.Tensor] = {}
-    for comp, seed in msg.seeds.items():
-        if comp not in own or not isinstance(seed, bytes) or len(seed) != KEY_BYTES:
-            raise ShareError("client input carries a malformed or misaddressed seed")
-        comps[comp] = _expand_bits(seed, nonce_id, input_id, comp, shape)
-    if msg.component is not None:
-        comp, packed = msg.component
-        if comp not in own or packed.dtype != torch.uint8 or tuple(packed.shape) != (packed_bytes(shape),):
+    count = math.prod(int(d) for d in shape)
+
+    def unpack(packed: torch.Tensor) -> torch.Tensor:
+        if packed.dtype != torch.uint8 or tuple(packed.shape) != (packed_bytes(shape),):
             raise ShareError("client input carries a malformed or misaddressed component")
-        count = 1
-        for d in shape:
-            count *= int(d)
-        comps[comp] = plane_to_bits(packed, count).reshape(shape)
-    if set(comps) != own:
-        raise ShareError("client input lacks a component this party must hold")
+        return plane_to_bits(packed, count).reshape(shape)
+
+    comps = _client_components(msg, own_upload_components(party.index, "bits"),
+                               lambda comp, seed: _expand_bits(seed, nonce_id, input_id, comp, shape), unpack)
     # The relay round (every party takes part, so rounds stay in lock-step): party 1 -> party 2, component 2.
     receiver = RELAYED_TO
     nbytes = packed_bytes(shape)
@@ -208,9 +223,6 @@ def receive_client_bits(
             {receiver: msg.component[1]} if party.index == RELAYED_BY else {},
             {RELAYED_BY: ((nbytes,), torch.uint8)} if party.index == receiver else {})
     if party.index == receiver:
-        count = 1
-        for d in shape:
-            count *= int(d)
         comps[RELAYED_COMPONENT] = plane_to_bits(got[RELAYED_BY], count).reshape(shape)
     return BShare(party, comps[party.index], comps[(party.index + 1) % 3])
 
@@ -229,19 +241,13 @@ def receive_client_share(
     if msg.kind != "ring" or msg.shape != shape or msg.input_id != input_id:
         raise ShareError(f"client input {msg.input_id} of shape {msg.shape} does not match "
                          f"the expected input {input_id} of shape {shape}")
-    own = {party.index, (party.index + 1) % 3}
-    comps: dict[int, torch.Tensor] = {}
-    for comp, seed in msg.seeds.items():
-        if comp not in own or not isinstance(seed, bytes) or len(seed) != KEY_BYTES:
-            raise ShareError("client input carries a malformed or misaddressed seed")
-        comps[comp] = _expand(seed, nonce_id, input_id, comp, shape)
-    if msg.component is not None:
-        comp, tensor = msg.component
-        if comp not in own or tensor.dtype != RING_DTYPE or tuple(tensor.shape) != shape:
+    def checked(tensor: torch.Tensor) -> torch.Tensor:
+        if tensor.dtype != RING_DTYPE or tuple(tensor.shape) != shape:
             raise ShareError("client input carries a malformed or misaddressed component")
-        comps[comp] = tensor
-    if set(comps) != own:
-        raise ShareError("client input lacks a component this party must hold")
+        return tensor
+
+    comps = _client_components(msg, {party.index, (party.index + 1) % 3},
+                               lambda comp, seed: _expand(seed, nonce_id, input_id, comp, shape), checked)
     return AShare(party, comps[party.index], comps[(party.index + 1) % 3], msg.frac)
 
 
