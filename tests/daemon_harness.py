@@ -25,10 +25,8 @@ import ctypes
 import os
 import queue
 import re
-import shutil
 import signal
 import subprocess
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -43,6 +41,7 @@ from protocol.bench_processes import free_addresses
 from protocol.pki import PARTY_ROLES, init_deployment
 from protocol.ring import FRAC_BITS, decode
 from protocol.zenoh_transport import PartyPresence
+from scenarios.demo import script  # noqa: F401 (re-exported: the tests launch console scripts through it)
 from uav_node.mpc_client import MpcClient
 
 ROOT = "privswarm"
@@ -70,17 +69,6 @@ atexit.register(_kill_leftovers)
 def _die_with_parent() -> None:  # runs in the child between fork and exec
     with contextlib.suppress(Exception):
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-
-
-def script(name: str) -> str:
-    """Path of an installed console script (next to this interpreter, else on PATH)."""
-    here = Path(sys.executable).parent / name
-    if here.exists():
-        return str(here)
-    found = shutil.which(name)
-    if found is None:
-        raise RuntimeError(f"console script {name!r} is not installed (pip install -e .)")
-    return found
 
 
 

@@ -344,6 +344,20 @@ class _FakeVehicle:
         raise AttributeError(name)
 
 
+def _node_on_bench(tmp_path, sc, scenario_name: str, at: tuple[float, float, float], **config):
+    """A UavNode (expert source) on a fake vehicle at `at`, its executor ticked by hand (no thread, no sim)."""
+    from uav_node.captioner import TelemetryCaptioner
+    from uav_node.guard import MissionLimits, SafetyGuard
+    from uav_node.node import Executor, NodeConfig, UavNode
+
+    node = UavNode(NodeConfig(scenario=scenario_name, key_dir=tmp_path, source="expert", **config), 0)
+    node.scenario, node.mission = sc, Mission(sc, 0)
+    node.limits, node.captioner, node.guard = MissionLimits.from_scenario(sc), TelemetryCaptioner(), SafetyGuard()
+    node.client = _FakeVehicle(at)
+    node.executor = Executor(node.client, node.clock, node.snapshot)
+    return node
+
+
 class _Script:
     name = "script"
 
@@ -363,17 +377,8 @@ class _Script:
 
 
 def test_decision_loop_continue_refusal_kept_plan_and_lost_link_return(tmp_path):
-    from uav_node.captioner import TelemetryCaptioner as Captioner
-    from uav_node.guard import MissionLimits, SafetyGuard
-    from uav_node.node import Executor, NodeConfig, UavNode
-
     sc = parse_scenario(short_scenario())
-    cfg = NodeConfig(scenario="urban-2", key_dir=tmp_path, source="expert", lost_link_cycles=3)
-    node = UavNode(cfg, 0)
-    node.scenario, node.mission = sc, Mission(sc, 0)
-    node.limits, node.captioner, node.guard = MissionLimits.from_scenario(sc), Captioner(), SafetyGuard()
-    node.client = _FakeVehicle((5.0, 38.0, 0.0))
-    node.executor = Executor(node.client, node.clock, node.snapshot)  # no thread: ticks by hand
+    node = _node_on_bench(tmp_path, sc, "urban-2", (5.0, 38.0, 0.0), lost_link_cycles=3)  # ticks by hand
     takeoff = f"Take off to {c.fmt(ALT)} m altitude"
     node.source = _Script([takeoff, takeoff, "Fly to the moon", "Hold position for 5 s", None, None, None])
     r = node.run_cycle()
@@ -399,16 +404,8 @@ def test_a_take_off_completed_while_the_model_thinks_still_reaches_the_mission(t
     """The take-off completes during the source call; the re-stated take-off is then refused in the air and the
     vehicle told to hold.  The completion must still reach the mission (it was dropped with the replaced plan, and
     a four-node plaintext run sat at 28 m in phase on_ground refusing its own take-off)."""
-    from uav_node.captioner import TelemetryCaptioner as Captioner
-    from uav_node.guard import MissionLimits, SafetyGuard
-    from uav_node.node import Executor, NodeConfig, UavNode
-
     sc = parse_scenario(short_scenario())
-    node = UavNode(NodeConfig(scenario="urban-2", key_dir=tmp_path, source="expert"), 0)
-    node.scenario, node.mission = sc, Mission(sc, 0)
-    node.limits, node.captioner, node.guard = MissionLimits.from_scenario(sc), Captioner(), SafetyGuard()
-    node.client = _FakeVehicle((5.0, 38.0, 0.0))
-    node.executor = Executor(node.client, node.clock, node.snapshot)  # no thread: ticks by hand
+    node = _node_on_bench(tmp_path, sc, "urban-2", (5.0, 38.0, 0.0))  # no executor thread: ticks by hand
     takeoff = f"Take off to {c.fmt(ALT)} m altitude"
 
     class Thinking(_Script):
@@ -433,16 +430,8 @@ def test_a_command_refused_for_low_battery_sends_the_uav_home(tmp_path):
     command at 26 %, refused every cycle, the UAV hovering) does not keep the UAV in the air: it goes home."""
     from dataclasses import replace
 
-    from uav_node.captioner import TelemetryCaptioner as Captioner
-    from uav_node.guard import MissionLimits, SafetyGuard
-    from uav_node.node import Executor, NodeConfig, UavNode
-
     sc = parse_scenario(short_scenario())
-    node = UavNode(NodeConfig(scenario="urban-2", key_dir=tmp_path, source="expert"), 0)
-    node.scenario, node.mission = sc, Mission(sc, 0)
-    node.limits, node.captioner, node.guard = MissionLimits.from_scenario(sc), Captioner(), SafetyGuard()
-    node.client = _FakeVehicle((5.0, 38.0, 0.0))
-    node.executor = Executor(node.client, node.clock, node.snapshot)
+    node = _node_on_bench(tmp_path, sc, "urban-2", (5.0, 38.0, 0.0))
     node.client.fly((5.0, 38.0, -ALT), 3000)
     node.client.tel = replace(node.client.tel, battery_pct=26.0)
     node.mission.command_completed(c.TakeOff(altitude_m=ALT))
@@ -739,17 +728,9 @@ def test_secure_node_gets_the_plaintext_models_command_and_parties_never_see_the
 def test_a_landing_refused_over_a_road_sends_the_uav_home(tmp_path):
     """The model asked to land over urban-4's car-2 road (a four-node plaintext run: the UAV was then driven over
     every lap): the guard refuses it and the node sends the UAV home, whose pad is clear of traffic."""
-    from uav_node.captioner import TelemetryCaptioner as Captioner
-    from uav_node.guard import MissionLimits, SafetyGuard
-    from uav_node.node import Executor, NodeConfig, UavNode
-
     sc = load_scenario("urban-4")
-    node = UavNode(NodeConfig(scenario="urban-4", key_dir=tmp_path, source="expert"), 0)
-    node.scenario, node.mission = sc, Mission(sc, 0)
-    node.limits, node.captioner, node.guard = MissionLimits.from_scenario(sc), Captioner(), SafetyGuard()
     home = sc.swarm.homes[0]
-    node.client = _FakeVehicle((home[0], home[1], 0.0))
-    node.executor = Executor(node.client, node.clock, node.snapshot)
+    node = _node_on_bench(tmp_path, sc, "urban-4", (home[0], home[1], 0.0))
     node.client.fly((35.5, 45.1, -10.0), 3000)
     node.mission.command_completed(c.TakeOff(altitude_m=sc.mission.altitude))
     node.source = _Script(["Land"])
@@ -762,16 +743,8 @@ def test_a_landing_refused_over_a_road_sends_the_uav_home(tmp_path):
 def test_a_command_is_judged_and_flown_from_where_the_vehicle_is_when_it_arrives(tmp_path):
     """A secure command takes tens of seconds; meanwhile the vehicle flew on. A plan laid from the position at the
     caption sent a UAV of a secure urban-4 demo back along a path nobody checked, into the mast M1."""
-    from uav_node.captioner import TelemetryCaptioner as Captioner
-    from uav_node.guard import MissionLimits, SafetyGuard
-    from uav_node.node import Executor, NodeConfig, UavNode
-
     sc = parse_scenario(short_scenario())
-    node = UavNode(NodeConfig(scenario="urban-2", key_dir=tmp_path, source="expert"), 0)
-    node.scenario, node.mission = sc, Mission(sc, 0)
-    node.limits, node.captioner, node.guard = MissionLimits.from_scenario(sc), Captioner(), SafetyGuard()
-    node.client = _FakeVehicle((5.0, 38.0, 0.0))
-    node.executor = Executor(node.client, node.clock, node.snapshot)
+    node = _node_on_bench(tmp_path, sc, "urban-2", (5.0, 38.0, 0.0))
     node.client.fly((5.0, 38.0, -ALT), 3000)
     node.mission.command_completed(c.TakeOff(altitude_m=ALT))
     moved = (12.0, 40.0, -ALT)
