@@ -98,16 +98,21 @@ def plot_formation(run_dir: Path, spacing: float | None, out: Path) -> None:
     plt.close(fig)
 
 
+def _stacked_bars(ax, x, series: dict[str, list[float]], **bar) -> None:
+    """One bar per x, stacked from the series in order, each series labelled for the legend."""
+    bottom = np.zeros(len(x))
+    for label, values in series.items():
+        v = np.asarray(values, dtype=float)
+        ax.bar(x, v, bottom=bottom, label=label, **bar)
+        bottom += v
+
+
 def plot_latency(rows: list[dict], out: Path) -> None:
     plt = _plt()
     fig, ax = plt.subplots(figsize=(9, 3.5))
     rows = [r for r in rows if r["decision"] != "source_error"]
-    x = np.arange(len(rows))
-    bottom = np.zeros(len(rows))
-    for part in LATENCY_PARTS:
-        v = np.array([r["latency_ms"].get(part, 0.0) for r in rows])
-        ax.bar(x, v, bottom=bottom, width=1.0, label=part)
-        bottom += v
+    _stacked_bars(ax, np.arange(len(rows)),
+                  {part: [r["latency_ms"].get(part, 0.0) for r in rows] for part in LATENCY_PARTS}, width=1.0)
     ax.set_xlabel("decision cycle (all UAVs, in order)")
     ax.set_ylabel("ms")
     ax.set_title("Decision-cycle latency by phase (caption to command sent)")
@@ -122,12 +127,7 @@ def plot_communication(m: dict, out: Path) -> None:
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.8))
     comm = m["communication_bytes"]
     parties = [k for k in sorted(comm) if k.startswith("party") and "->" not in k]
-    phases = MPC_PHASES
-    bottom = np.zeros(len(parties))
-    for ph in phases:
-        v = np.array([comm[p].get(ph, 0) for p in parties]) / 1e6
-        a1.bar(parties, v, bottom=bottom, label=ph)
-        bottom += v
+    _stacked_bars(a1, parties, {ph: [comm[p].get(ph, 0) / 1e6 for p in parties] for ph in MPC_PHASES})
     up = [comm.get(f"uav->party{p}", {}).get("upload", 0) / 1e6 for p in range(3)]
     a1.bar([f"uav->party{p}" for p in range(3)], up, color="0.4", label="UAV upload")
     a1.set_ylabel("MB sent over the mission")
