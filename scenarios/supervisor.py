@@ -132,7 +132,7 @@ class Supervisor:
                 exited.append(child)
         return exited
 
-    def signal(self, names: Iterable[str], sig: int = signal.SIGTERM) -> None:
+    def send_signal(self, names: Iterable[str], sig: int = signal.SIGTERM) -> None:
         for name in names:
             child = self.children.get(name)
             if child is not None and child.running:
@@ -154,7 +154,7 @@ class Supervisor:
     def stop(self, names: Iterable[str], grace_s: float = STOP_GRACE_S) -> None:
         """SIGTERM, wait up to `grace_s`, then SIGKILL (and reap) what is left."""
         names = list(names)
-        self.signal(names, signal.SIGTERM)
+        self.send_signal(names, signal.SIGTERM)
         for name in self.wait(names, grace_s):
             child = self.children[name]
             with contextlib.suppress(ProcessLookupError):
