@@ -7,11 +7,16 @@
 - the three party services' commands exactly as the compose file gives them (`operator-station run --index i
   --config ...`, `compute-server run --config ...`) with deploy/compose/party.json (its volume paths moved to
   the temporary directory, and optionally a shorter op timeout), and
-- for the first `uavs` uav-N services, a UAV-side client (`python -m protocol.netns uav`): it loads the
-  service's deploy/compose/node.json with the node's own loader (uav_node.node.load_config), opens the zenoh
-  session a secure node opens (its own certificate, the three party addresses of the config) and serves
-  secure-generation requests (uav_node.mpc_client.generate) from its stdin.  The full `uav-node run` needs
-  the simulator and a mission; this client is the part of it that talks to the parties.
+- for the first `uavs` uav-N services, either a UAV-side client (`python -m protocol.netns uav`): it loads
+  the service's deploy/compose/node.json with the node's own loader (uav_node.node.load_config), opens the
+  zenoh session a secure node opens (its own certificate, the three party addresses of the config) and
+  serves secure-generation requests (uav_node.mpc_client.generate) from its stdin; or, with `mission=True`,
+  the service's own compose command (`uav-node run --uav-id i --config .../node.json`: caption, share at the
+  source, reconstruct, guard, MAVLink) beside the `swarm-sim` service's compose command (`swarm-sim run
+  --idle --bind 0.0.0.0 ...`) in a namespace of its own, both started and stopped through
+  scenarios.supervisor.  MAVLink (node -> swarm-sim) and the swarm beacons (node <-> node) are UDP: they
+  cross the bridge with the tbf rate but not the relay (which carries TCP), i.e. without the profile's
+  delay; on a real deployment they are the vehicle's own radio links, not the parties' WAN.
 
 Network: a "switch" namespace holds a Linux bridge on NET_PREFIX.0/24 and the relay; every service
 namespace is joined to the bridge by a veth pair and gets NET_PREFIX.<FIRST_NODE_HOST + k>.  Service names
@@ -61,8 +66,14 @@ FIRST_RELAY_HOST = 100
 ZENOH_PORT = 7447
 """The parties' zenoh port: docker-compose.yml's `expose: ["7447"]` and deploy/compose/party.json's addresses."""
 DEPLOY_VOLUME = "/deploy"
+DATA_VOLUME = "/data"
 CONFIG_MOUNT = "/etc/privswarm"
-"""Where docker-compose.yml mounts the `deploy` volume and ./deploy/compose; moved to the work directory here."""
+"""Where docker-compose.yml mounts the `deploy` and `data` volumes and ./deploy/compose; moved to the work
+directory here (work/deploy, work/data, work/etc)."""
+ABSENT_HOST = 254
+"""NET_PREFIX.254: what the name of a compose service this run does not start resolves to (e.g. uav-2 in a
+node's swarm peers when only uav-0 and uav-1 run).  No namespace has that address, so datagrams to it go
+nowhere (as to a stopped container) and the name never falls through to a DNS lookup that could stall."""
 TBF_BURST_S = 0.002
 TBF_MIN_BURST_BYTES = 128 * 1024
 """tbf bucket: 2 ms at the rate, at least 128 KiB (two 64 KiB GSO packets of a veth, which a smaller bucket
@@ -117,7 +128,7 @@ class Service:
 
     name: str
     command: tuple[str, ...]
-    kind: str  # "party" or "uav"
+    kind: str  # "party", "uav" or "sim"
     index: int
 
 
@@ -137,10 +148,13 @@ def read_compose(path: Path = COMPOSE_FILE) -> tuple[dict[str, Any], list[Servic
             services.append(Service(name, tuple(cmd), "party", 2))
         elif cmd[:2] == ["uav-node", "run"]:
             services.append(Service(name, tuple(cmd), "uav", int(_option(cmd, "--uav-id") or 0)))
+        elif cmd[:2] == ["swarm-sim", "run"]:
+            services.append(Service(name, tuple(cmd), "sim", 0))
     parties = sorted((s for s in services if s.kind == "party"), key=lambda s: s.index)
     if [s.index for s in parties] != [0, 1, 2]:
         raise ValueError(f"{path}: expected three party services with indices 0, 1, 2, got {parties}")
-    return doc, parties + sorted((s for s in services if s.kind == "uav"), key=lambda s: s.index)
+    return doc, (parties + sorted((s for s in services if s.kind == "uav"), key=lambda s: s.index)
+                 + [s for s in services if s.kind == "sim"])
 
 
 def _die_with_parent() -> None:  # runs in the child between fork and exec
@@ -285,7 +299,8 @@ class ComposeNetns:
     """The compose topology's parties and `uavs` UAV clients in namespaces; see the module docstring."""
 
     def __init__(self, work: Path, *, uavs: int = 2, profile: str = "lan", model_dir: Path | None = None,
-                 op_timeout_s: float | None = None, compose: Path = COMPOSE_FILE, seed: int = 0) -> None:
+                 op_timeout_s: float | None = None, compose: Path = COMPOSE_FILE, seed: int = 0,
+                 mission: bool = False) -> None:
         if profile not in PROFILES:
             raise ValueError(f"unknown network profile {profile!r} (choose from {', '.join(PROFILES)})")
         self.work = Path(work).resolve()
@@ -296,7 +311,13 @@ class ComposeNetns:
         if not 1 <= uavs <= len(uav_services):
             raise ValueError(f"uavs must be 1..{len(uav_services)} (the compose file's uav services)")
         self.uav_services = uav_services[:uavs]
-        self.services = self.parties + self.uav_services
+        self.mission = mission
+        sims = [s for s in services if s.kind == "sim"]
+        if mission and len(sims) != 1:
+            raise ValueError(f"{self.compose_path}: a mission needs one swarm-sim service, found {len(sims)}")
+        self.sim = sims[0] if mission else None
+        self.services = self.parties + self.uav_services + ([self.sim] if mission else [])
+        self.absent = [s.name for s in services if s not in self.services]
         self.profile = PROFILES[profile]
         self.model_dir = model_dir
         self.op_timeout_s = op_timeout_s
@@ -311,6 +332,7 @@ class ComposeNetns:
         self.logs = self.work / "logs"
         self.procs: dict[str, subprocess.Popen] = {}
         self.clients: dict[str, UavClient] = {}
+        self.sup = None  # scenarios.supervisor.Supervisor of swarm-sim and the uav-node processes (mission=True)
         self.relay: subprocess.Popen | None = None
         self._relay_out: _Lines | None = None
         self._created: list[str] = []
@@ -319,10 +341,11 @@ class ComposeNetns:
 
     # -- topology ---------------------------------------------------------------------
     def _links(self) -> list[dict]:
-        """Every dialled link: party i -> party j < i (protocol.zenoh_config.party_mesh), UAV -> each party."""
+        """Every dialled link: party i -> party j < i (protocol.zenoh_config.party_mesh), UAV -> each party
+        (the simulator dials no party)."""
         out = []
         for src in self.services:
-            targets = [p for p in self.parties if src.kind == "uav" or p.index < src.index]
+            targets = [p for p in self.parties if src.kind == "uav" or (src.kind == "party" and p.index < src.index)]
             for dst in targets:
                 out.append({"name": f"{src.name}->{dst.name}", "src": src.name, "dst": dst.name,
                             "listen": [f"{NET_PREFIX}.{FIRST_RELAY_HOST + len(out)}", ZENOH_PORT],
@@ -336,6 +359,7 @@ class ComposeNetns:
         for s in self.services:
             if s.name != service:
                 lines.append(f"{via.get(s.name, self.ip[s.name])} {s.name}")
+        lines += [f"{NET_PREFIX}.{ABSENT_HOST} {name}" for name in self.absent]
         return "\n".join(lines) + "\n"
 
     # -- set-up -------------------------------------------------------------------------
@@ -349,7 +373,10 @@ class ComposeNetns:
             self._make_network()
             self._start_relay()
             self._start_parties()
-            self._start_clients()
+            if self.mission:
+                self._start_mission()
+            else:
+                self._start_clients()
         except BaseException:
             self.close()
             raise
@@ -377,8 +404,13 @@ class ComposeNetns:
         return dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
 
     def _moved(self, value: Any) -> Any:
-        if isinstance(value, str) and value.startswith(DEPLOY_VOLUME):
-            return str(self.deploy) + value[len(DEPLOY_VOLUME):]
+        """A compose path moved to the work directory: /deploy..., /data..., /etc/privswarm/... ."""
+        if isinstance(value, str):
+            for mount, to in ((DEPLOY_VOLUME, self.deploy), (DATA_VOLUME, self.work / "data"),
+                              (CONFIG_MOUNT, self.work / "etc")):
+                if value == mount or value.startswith(mount + "/"):
+                    return str(to) + value[len(mount):]
+            return value
         if isinstance(value, dict):
             return {k: self._moved(v) for k, v in value.items()}
         return value
@@ -393,7 +425,7 @@ class ComposeNetns:
         if self.op_timeout_s is not None:
             party["op_timeout_s"] = self.op_timeout_s
         node = self._moved(json.loads((src / "node.json").read_text()))
-        node["log_dir"] = str(self.work / "data" / "uav-logs")
+        (self.work / "data").mkdir(parents=True, exist_ok=True)
         self.config_path("party.json").parent.mkdir(parents=True, exist_ok=True)
         self.config_path("party.json").write_text(json.dumps(party, indent=2))
         self.config_path("node.json").write_text(json.dumps(node, indent=2))
@@ -447,10 +479,10 @@ class ComposeNetns:
         if line != "relay ready":
             raise RuntimeError(f"relay did not start ({line!r}); log:\n{(self.logs / 'relay.log').read_text()}")
 
-    def _party_command(self, service: Service) -> list[str]:
-        """The compose command, its config file (mounted at /etc/privswarm) at work/etc."""
-        cmd = [str(self.work / "etc" / c[len(CONFIG_MOUNT) + 1:]) if c.startswith(CONFIG_MOUNT + "/") else c
-               for c in service.command]
+    def _service_command(self, service: Service) -> list[str]:
+        """The compose command, its config file (mounted at /etc/privswarm) at work/etc and its volume paths
+        (/deploy, /data) in the work directory."""
+        cmd = [self._moved(c) for c in service.command]
         return [_script(cmd[0]), *cmd[1:]]
 
     def log_path(self, service: str) -> Path:
@@ -473,7 +505,7 @@ class ComposeNetns:
             self._marks[s.name] = self.mark(s.name)
             with open(self.log_path(s.name), "ab") as log:
                 self.procs[s.name] = subprocess.Popen(
-                    ["ip", "netns", "exec", self.ns[s.name], *self._party_command(s)], stdin=subprocess.DEVNULL,
+                    ["ip", "netns", "exec", self.ns[s.name], *self._service_command(s)], stdin=subprocess.DEVNULL,
                     stdout=log, stderr=log, cwd=self.work, env=self._env(), preexec_fn=_die_with_parent)
         for s in self.parties:
             self.wait_log(s.name, r"event=started", STARTUP_TIMEOUT_S, since=self._marks[s.name])
@@ -505,6 +537,51 @@ class ComposeNetns:
             self.clients[s.name] = UavClient(s, proc, self.log_path(s.name))
         for client in self.clients.values():
             client.wait_ready(STARTUP_TIMEOUT_S)
+
+    def _start_mission(self) -> None:
+        """swarm-sim's compose command, then each uav-N service's, in their namespaces (scenarios.supervisor)."""
+        from scenarios.demo import DemoError, _wait_for_text
+        from scenarios.supervisor import Supervisor
+
+        self.sup = Supervisor(env=self._env(), pid_file=self.work / "processes.json")
+        self.uav_logs.mkdir(parents=True, exist_ok=True)
+        last = max(s.index for s in read_compose(self.compose_path)[1] if s.kind == "uav")
+        try:
+            sim = self.sup.start(self.sim.name, ["ip", "netns", "exec", self.ns[self.sim.name],
+                                                 *self._service_command(self.sim)], self.log_path(self.sim.name),
+                                 cwd=self.work)
+            # the simulator serves every compose UAV's vehicle (the scenario's swarm), started or not
+            _wait_for_text(self.sup, sim, rf"MAVLink uav-{last}: udp", STARTUP_TIMEOUT_S)
+        except DemoError as exc:
+            raise RuntimeError(str(exc)) from None
+        for s in self.uav_services:
+            self.sup.start(s.name, ["ip", "netns", "exec", self.ns[s.name], *self._service_command(s)],
+                           self.log_path(s.name), cwd=self.work)
+
+    @property
+    def uav_logs(self) -> Path:
+        """Where the nodes write uav-N.jsonl (node.json's log_dir, /data/uav-logs, moved)."""
+        return Path(self._moved(json.loads(self.config_path("node.json").read_text())["log_dir"]))
+
+    @property
+    def trace_path(self) -> Path:
+        """The simulator's trace (its compose command's --trace, moved)."""
+        return Path(self._moved(_option(list(self.sim.command), "--trace")))
+
+    def dead_processes(self) -> list[str]:
+        """The mission processes (swarm-sim, nodes) and parties that are no longer running, with their exits."""
+        out = [f"{n} exited with {p.returncode}" for n, p in self.procs.items()
+               if n in {s.name for s in self.parties} and p.poll() is not None]
+        if self.sup is not None:
+            self.sup.poll()
+            out += [f"{c.name} {c.describe_exit()}" for c in self.sup.children.values() if not c.running]
+        return out
+
+    def stop_mission(self) -> None:
+        """Stop the nodes (SIGTERM: each applies on_shutdown and writes its end record), then the simulator."""
+        if self.sup is not None:
+            self.sup.stop([s.name for s in self.uav_services])
+            self.sup.stop([self.sim.name])
 
     # -- while running ----------------------------------------------------------------------
     def set_profile(self, name: str) -> None:
@@ -543,6 +620,9 @@ class ComposeNetns:
     # -- teardown --------------------------------------------------------------------------
     def close(self) -> None:
         """Stop every process started here, then delete every namespace and hosts file created here."""
+        if self.sup is not None:
+            with contextlib.suppress(Exception):
+                self.sup.close()  # nodes first, then the simulator (newest first)
         for proc in [c.proc for c in self.clients.values()] + ([self.relay] if self.relay is not None else []):
             with contextlib.suppress(Exception):
                 proc.stdin.close()  # the UAV clients and the relay exit at EOF

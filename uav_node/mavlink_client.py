@@ -37,8 +37,10 @@ DO_ORBIT as COMMAND_INT in MAV_FRAME_LOCAL_NED.
 
 from __future__ import annotations
 
+import ipaddress
 import math
 import select
+import socket
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -144,17 +146,33 @@ class _Offboard:
     yaw: float | None
 
 
+def default_bind(vehicle_host: str) -> tuple[str, int]:
+    """Where the client's socket binds (port 0: a free one): 127.0.0.1 for a vehicle on loopback; else the
+    wildcard, so the kernel sends from the interface that routes to the vehicle.  A socket bound to 127.0.0.1
+    cannot reach another host: the docker-compose node (vehicle `swarm-sim`, another container) never got a
+    heartbeat through it (found by tests/test_netns_mission.py, the compose services in network namespaces)."""
+    try:
+        infos = socket.getaddrinfo(vehicle_host, None, socket.AF_INET, socket.SOCK_DGRAM)
+    except socket.gaierror:
+        infos = []
+    loopback = bool(infos) and all(ipaddress.ip_address(i[4][0]).is_loopback for i in infos)
+    return ("127.0.0.1" if loopback else "0.0.0.0", 0)
+
+
 class MavlinkClient:
     """MAVLink 2 client of one vehicle endpoint; see the module docstring."""
 
     def __init__(self, vehicle: tuple[str, int], *, key: bytes | None, target_system: int = 1,
                  target_component: int = mavlink.MAV_COMP_ID_AUTOPILOT1, source_system: int | None = None,
                  source_component: int = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER, link_id: int = 1,
-                 bind: tuple[str, int] = ("127.0.0.1", 0), heartbeat_hz: float = 1.0, setpoint_hz: float = 4.0,
+                 bind: tuple[str, int] | None = None, heartbeat_hz: float = 1.0, setpoint_hz: float = 4.0,
                  ack_timeout_s: float = DEFAULT_ACK_TIMEOUT_S, retries: int = DEFAULT_RETRIES) -> None:
         """`key` None: unsigned (for an insecure vehicle).  The default source is a companion on the vehicle:
-        the vehicle's system id with MAV_COMP_ID_ONBOARD_COMPUTER."""
+        the vehicle's system id with MAV_COMP_ID_ONBOARD_COMPUTER.  `bind` None: a free port on loopback when
+        the vehicle is on loopback, else on every interface (`default_bind`)."""
         self.vehicle = (vehicle[0], int(vehicle[1]))
+        if bind is None:
+            bind = default_bind(self.vehicle[0])
         self.target_system, self.target_component = target_system, target_component
         self.heartbeat_hz, self.setpoint_hz = heartbeat_hz, setpoint_hz
         self.ack_timeout_s, self.retries = ack_timeout_s, retries
