@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
+import math
 import os
 import random
 import shutil
@@ -22,6 +23,7 @@ import time
 from importlib import resources
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
@@ -760,3 +762,49 @@ def test_a_command_is_judged_and_flown_from_where_the_vehicle_is_when_it_arrives
     assert r["decision"] == "approved", (r.get("refusal_reason"), r.get("refusal_detail"))
     assert r["judged_at"]["position"] == list(moved)
     assert r["plan_waypoints"] == [[moved[0], moved[1], -(ALT + 5)]]  # straight up from where it is now
+
+
+def test_a_detour_is_planned_round_the_obstacle_where_the_rangefinder_sees_it_when_the_command_arrives(tmp_path):
+    """The obstacle estimate is the vehicle's position plus the forward range: judged from the position at arrival
+    with the range from the caption, the obstacle would sit as far beyond its place as the UAV flew meanwhile."""
+    from dataclasses import replace
+    from types import MappingProxyType
+
+    from scenarios.scenario import DEFAULT_OBSTACLE_SIZE_M, ObstacleKind
+
+    sc = parse_scenario(short_scenario())
+    start = np.array([5.0, 38.0])
+    node = _node_on_bench(tmp_path, sc, "urban-2", (*start, 0.0))
+    node.client.fly((*start, -ALT), 3000)
+    node.mission.command_completed(c.TakeOff(altitude_m=ALT))
+    node.mission.command_completed(c.parse("Form a line formation with 5 m spacing, heading 0 degrees"))
+    track = np.asarray(WAYPOINT[:2]) - start
+    track /= np.linalg.norm(track)
+    lateral = np.array([-track[1], track[0]])
+    yaw = math.atan2(track[1], track[0])
+    sx, sy, _ = DEFAULT_OBSTACLE_SIZE_M[ObstacleKind.CROSSING_AIRCRAFT]
+    radius = math.hypot(sx, sy) / 2
+    first_range, flown = 6.0, 3.0
+    centre = start + (first_range + radius) * track  # where the obstacle is, seen at the caption and at arrival
+
+    def sees(position, rng, t_ms):
+        node.client.fly((*position, -ALT), t_ms)
+        node.client.tel = replace(node.client.tel, attitude=(0.0, 0.0, yaw), velocity=(*(2.0 * track), 0.0),
+                                  distances=MappingProxyType({0: rng}))
+
+    sees(start, first_range, 4000)
+    clearance = 3.0
+
+    class Slow(_Script):
+        def command(self, caption, state):
+            sees(start + flown * track, first_range - flown, 5500)  # it flew on towards the obstacle meanwhile
+            return super().command(caption, state)
+
+    node.source = Slow([c.render(c.Detour(side="left", clearance_m=clearance))])
+    r = node.run_cycle()
+    assert "crossing the path at 6 m" in r["caption"]
+    assert r["decision"] == "approved", (r.get("refusal_reason"), r.get("refusal_detail"))
+    wps = np.array(r["plan_waypoints"])[:, :2] - start
+    abeam = wps[np.argmax(np.abs(wps @ lateral))]  # the detour's widest point is beside the obstacle
+    assert abs(abeam @ track - (first_range + radius)) < 1.0
+    assert np.min(np.linalg.norm(wps + start - centre, axis=1)) >= radius + clearance - 0.1

@@ -845,7 +845,7 @@ class UavNode:
             # Judge and fly from where the vehicle and the others are now, not where they were at the caption: a
             # secure command takes tens of seconds, and a plan laid from the old position sent a UAV back along
             # an unchecked path (urban-4, secure demo: from its inspection point into the mast M1).
-            v, peers = self._fresh_state(v, peers)
+            v, peers, obs = self._fresh_state(v, peers, obs)
             rec["judged_at"] = {"t_vehicle": _r(v.t, 3), "position": [_r(x, 2) for x in v.position]}
             verdict = self.guard.check(parse_error if cmd is None else cmd, self._guard_context(v, peers, obs))
             timings["guard"] = (time.perf_counter() - t) * 1e3
@@ -873,11 +873,22 @@ class UavNode:
         rec["timings_ms"] = {k: _r(x) for k, x in timings.items()}
         return rec
 
-    def _fresh_state(self, v, peers):
-        """This vehicle's telemetry and the others' beacons as of now (the cycle's own if none is newer)."""
+    def _fresh_state(self, v, peers, obs):
+        """This vehicle's telemetry, the others' beacons and the observation built from them (rangefinder hits,
+        the obstacle ahead) as of now; the cycle's own where none is newer or the new one cannot be built.
+
+        They go together: an obstacle estimate is the vehicle's position plus the hit's range, so a stale range
+        from a fresh position would put the obstacle as far beyond where it is as the vehicle flew meanwhile."""
+        from uav_node.captioner import ObservationError
+
         now = self.snapshot()
+        now = v if now is None else now
         fresh_peers = self.swarm.peer_states() if self.swarm is not None else peers
-        return (v if now is None else now), fresh_peers
+        try:
+            fresh_obs = self.mission.observation(now, fresh_peers, link_pct=self.link.pct)
+        except (ObservationError, ValueError):
+            return v, peers, obs
+        return now, fresh_peers, fresh_obs
 
     def _failsafe_return(self, v, peers, obs, rec: dict, why: str) -> None:
         """A command refused below the return reserve, or a landing refused over a road: the vehicle goes home on
