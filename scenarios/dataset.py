@@ -24,7 +24,7 @@ from scenarios.expert import decide
 from scenarios.mission_state import LEVELS, sample_state
 from uav_node.commands import render, to_json
 
-GENERATOR_VERSION = "2"  # bump whenever a change alters the samples a seed produces
+GENERATOR_VERSION = "3"  # bump whenever a change alters the samples a seed produces
 LEVEL_WEIGHTS = (0.3, 0.4, 0.3)  # curriculum levels 1, 2, 3
 SPLITS = (("train", 0.8), ("val", 0.1), ("test", 0.1))
 HELDOUT_SPLIT = "heldout"

@@ -17,6 +17,7 @@ rules, triggers of lower-priority rules), checked against the expert itself.
 
 from __future__ import annotations
 
+import math
 import random
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -201,10 +202,15 @@ class MissionState(_Model):
 # ----------------------------------------------------------------------------------------------
 
 LEVELS = (1, 2, 3)
-# Sampled values keep this distance from every threshold of the expert: the dataset teaches the
-# rule, not a coin flip on the boundary digit (the expert itself is defined on every value).
+# Sampled distances, heights and speeds keep this distance from every threshold of the expert: the
+# dataset teaches the rule, not a coin flip on the boundary digit (the expert itself is defined on every
+# value).  Percent readings are the exception (`reading_below`): they are sampled up to the threshold.
 THRESHOLD_GAP = 2.0
 DECIMAL_SHARE = 0.2  # share of coordinates / speeds drawn with one decimal instead of whole metres
+READING_DECIMAL_SHARE = 0.3  # share of percent readings (battery, link, visibility) with one decimal, as onboard
+# Nominal battery / link draws: this share lies just above the threshold (the competing-value band), at every
+# level, so that "Return to home" vs the phase's own command is learnt across the whole range the demo crosses.
+NEAR_NOMINAL_SHARE = 0.25
 DETECTIONS = ("movement", "a person", "a vehicle", "a heat signature", "smoke", "an open window", "a parked van")
 PLACES = ("rooftop", "parking lot", "intersection", "courtyard", "loading dock", "bus stop", "entrance",
           "antenna mast", "plaza", "alley", "warehouse door", "water tower", "crane", "footbridge")
@@ -226,6 +232,25 @@ def grid(rng: random.Random, lo: float, hi: float, decimals_share: float = DECIM
     if rng.random() < decimals_share:
         return round(rng.uniform(lo, hi), 1) + 0.0
     return float(rng.randint(int(lo), int(hi)))
+
+
+def reading_below(rng: random.Random, threshold: float, lo: float) -> float:
+    """A percent reading in [lo, threshold), on the caption grid: triggers a `value < threshold` rule.
+
+    Percent readings (battery, link, visibility) are sampled right up to their thresholds, unlike
+    distances and heights (THRESHOLD_GAP): a real UAV's battery runs down through 30 % and the
+    onboard captioner states it with one decimal, so the model must see 29.9 and 30 on their sides.
+    """
+    if rng.random() < READING_DECIMAL_SHARE:
+        return rng.randint(round(lo * 10), round(threshold * 10) - 1) / 10 + 0.0
+    return float(rng.randint(int(lo), math.ceil(threshold) - 1))
+
+
+def reading_above(rng: random.Random, threshold: float, hi: float) -> float:
+    """A percent reading in [threshold, hi], on the caption grid: does not trigger `value < threshold`."""
+    if rng.random() < READING_DECIMAL_SHARE:
+        return rng.randint(round(threshold * 10), round(hi * 10)) / 10 + 0.0
+    return float(rng.randint(math.ceil(threshold), int(hi)))
 
 
 def below(rng: random.Random, threshold: float, lo: float) -> float:
@@ -302,6 +327,20 @@ def _place(rng: random.Random, d: dict, phase: Phase) -> None:
     d["ground_speed_ms"] = speed
 
 
+# (lowest nominal value, start of the plainly nominal range): battery and link draw NEAR_NOMINAL_SHARE of
+# their nominal values between the two (at or above the expert's threshold), the rest up to 100 %.
+NOMINAL_BATTERY_PCT = (30.0, 45.0)  # expert.LOW_BATTERY_PCT, + NEAR_THRESHOLD_BAND
+NOMINAL_LINK_PCT = (20.0, 50.0)  # expert.LOST_LINK_PCT
+NOMINAL_VISIBILITY_PCT = (50.0, 60.0)  # expert.LOW_VISIBILITY_PCT
+
+
+def _nominal_reading(rng: random.Random, bounds: tuple[float, float]) -> float:
+    lowest, plain = bounds
+    if rng.random() < NEAR_NOMINAL_SHARE:
+        return reading_above(rng, lowest, plain)
+    return reading_above(rng, plain, 100.0)
+
+
 def _base(rng: random.Random, phase: Phase) -> dict:
     """A nominal state: nothing in it triggers a rule above the phase's own."""
     swarm = rng.randint(*SWARM_SIZE_RANGE)
@@ -319,8 +358,9 @@ def _base(rng: random.Random, phase: Phase) -> dict:
         "obstacle": None, "nfz": None, "moving_obstacles": rng.randint(0, 4),
         "wind_speed_ms": wind, "wind_dir_deg": float(rng.randrange(0, 360, 10)),
         "gust_ms": None if rng.random() < 0.6 else wind + float(rng.randint(2, 8)),
-        "visibility_pct": float(rng.randint(60, 100)), "battery_pct": float(rng.randint(45, 100)),
-        "link_pct": float(rng.randint(50, 100)), "event": None,
+        "visibility_pct": _nominal_reading(rng, NOMINAL_VISIBILITY_PCT),
+        "battery_pct": _nominal_reading(rng, NOMINAL_BATTERY_PCT), "link_pct": _nominal_reading(rng, NOMINAL_LINK_PCT),
+        "event": None,
         "time_of_day": f"{rng.randint(0, 23):02d}:{rng.randint(0, 59):02d}",
         "temperature_c": grid(rng, -5, 38, decimals_share=0.1), "building_count": rng.randint(20, 800),
         "gps_satellites": rng.randint(6, 24), "traffic": rng.choice(("light", "moderate", "heavy")),
@@ -346,20 +386,20 @@ def _ex():
 
 
 def _critical(rng):
-    return below(rng, _ex().CRITICAL_BATTERY_PCT, 2)
+    return reading_below(rng, _ex().CRITICAL_BATTERY_PCT, 2)
 
 
 def _low_battery(rng):
     ex = _ex()
-    return float(rng.randint(int(ex.CRITICAL_BATTERY_PCT + THRESHOLD_GAP), int(ex.LOW_BATTERY_PCT - THRESHOLD_GAP)))
+    return reading_above(rng, ex.CRITICAL_BATTERY_PCT, ex.LOW_BATTERY_PCT - 0.1)
 
 
 def _lost_link(rng):
-    return below(rng, _ex().LOST_LINK_PCT, 1)
+    return reading_below(rng, _ex().LOST_LINK_PCT, 1)
 
 
 def _near(threshold: float):
-    return lambda rng: above(rng, threshold, threshold + NEAR_THRESHOLD_BAND)
+    return lambda rng: reading_above(rng, threshold, threshold + NEAR_THRESHOLD_BAND)
 
 
 def _fly_below(rng: random.Random, d: dict, top: float) -> None:
@@ -405,9 +445,9 @@ def _visibility(fast: bool):
     def apply(rng: random.Random, d: dict) -> None:
         bands = _ex().VISIBILITY_SPEED_LIMITS
         band = rng.randrange(len(bands))
-        lo = bands[band - 1][0] + THRESHOLD_GAP if band else 3.0  # 3 %: fog, not a blind camera
+        lo = bands[band - 1][0] if band else 3.0  # 3 %: fog, not a blind camera
         upper, limit = bands[band]
-        d["visibility_pct"] = float(rng.randint(int(lo), int(upper - THRESHOLD_GAP)))
+        d["visibility_pct"] = reading_below(rng, upper, lo)
         if fast:
             d["ground_speed_ms"] = grid(rng, limit + THRESHOLD_GAP, 12)
         else:

@@ -289,3 +289,47 @@ def test_captions_and_commands_fit_the_command_models_context(pool, heldout):
         fam = cap.FAMILIES[s["style"]]
         need = fam.token_factor * cap.estimate_tokens(s["caption"]) + cap.estimate_tokens(s["command"])
         assert need <= cap.TOKEN_LIMIT - cap.TOKEN_MARGIN, s["caption"]
+
+
+# The readings a decision may compare against a threshold or copy, by Decision.fields key: each must be
+# written in the caption as a number (uav_node.commands.fmt, maybe with ".0"), not only its clause present.
+_DECISIVE_NUMBERS = {
+    "battery": lambda s: [s.battery_pct], "link": lambda s: [s.link_pct], "visibility": lambda s: [s.visibility_pct],
+    "ground_speed": lambda s: [s.ground_speed_ms], "ceiling": lambda s: [s.ceiling_m],
+    "mission_altitude": lambda s: [s.mission_altitude_m],
+    "obstacle": lambda s: [s.obstacle.distance_m] + ([s.obstacle.height_m] if s.obstacle.height_m else []),
+}
+
+
+def _says(text: str, v: float) -> bool:
+    return re.search(rf"(?<![\d.]){re.escape(c.fmt(v))}(\.0)?(?![\d]|\.\d)", text) is not None
+
+
+def test_the_decisive_fields_of_the_experts_decision_are_in_the_caption():
+    """Every field the expert's decision read is stated, with its number, in every family and level."""
+    for scenario in sorted(SCENARIOS):
+        for i in range(30):
+            rng = random.Random(f"decisive/{scenario}/{i}")
+            level = LEVELS[i % 3]
+            state = sample_state(rng, level, scenario)
+            decision = ex.decide(state)
+            fam = (*cap.TRAIN_FAMILIES, cap.HELDOUT_FAMILY)[i % 5]
+            caption = cap.render_caption(state, fam, rng, level)
+            assert decision.fields <= caption.clauses, (scenario, caption.text)
+            for key in decision.fields & set(_DECISIVE_NUMBERS):
+                for v in _DECISIVE_NUMBERS[key](state):
+                    assert _says(caption.text, v), (key, v, caption.text)
+
+
+def test_percent_readings_reach_their_thresholds_on_both_sides():
+    """Battery readings are sampled right up to the expert's thresholds, also with one decimal (as onboard)."""
+    seen = set()
+    for i in range(3000):
+        state = sample_state(random.Random(f"readings/{i}"), LEVELS[i % 3])
+        seen.add(state.battery_pct)
+        assert ex.decide(state).rule != "low_battery" or state.battery_pct < ex.LOW_BATTERY_PCT
+    for threshold in (ex.CRITICAL_BATTERY_PCT, ex.LOW_BATTERY_PCT):
+        assert threshold in seen and threshold - 1 in seen
+        decimals = {b for b in seen if b != int(b)}
+        assert any(threshold - 2 < b < threshold for b in decimals)
+        assert any(threshold < b < threshold + 2 for b in decimals)
