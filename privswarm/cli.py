@@ -171,9 +171,13 @@ def bench_gpt2(
                                               "namespaces (protocol.netns; needs root) and times secure generation "
                                               "requests from a UAV client per profile.")] = None,
     repeats: Annotated[int, typer.Option("--repeats", min=1, help="With --netem: requests per profile.")] = 1,
+    batch: Annotated[int, typer.Option("--batch", min=1, help="Prompts run as one batched forward per step (as "
+                                       "the daemons batch several UAVs' requests).")] = 1,
 ) -> None:
     """Secure GPT-2 prefill and per-token generation time, bytes and rounds by phase, beside transformers."""
     if netem is not None:
+        if batch != 1:
+            raise typer.BadParameter("--netem times single requests from one UAV client", param_hint="--batch")
         from parties.bench_netem import run_netem_benchmark
         from protocol.netns import NetnsUnavailable
 
@@ -191,7 +195,7 @@ def bench_gpt2(
     from parties.bench_gpt2 import run_gpt2_benchmark
 
     run_gpt2_benchmark(config, prompt, new_tokens, parties, public_weights,
-                       json_path or Path("bench-results/gpt2.json"))
+                       json_path or Path("bench-results/gpt2.json"), batch=batch)
 
 
 def _parse_host_options(values: list[str]) -> dict[str, list[str]]:
