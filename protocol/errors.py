@@ -24,7 +24,15 @@ class PeerTimeout(ProtocolError):
 
 
 class PeerAborted(ProtocolError):
-    """Another party of the session failed, so this one stops too."""
+    """Another party of the session failed, so this one stops too.
+
+    `cause`: why the session failed where it first failed, as that party's abort said ("at party 1: timed out
+    after 10.0 s waiting for party 2 (op '...')"): an engine error's text, which names parties and ops and
+    never a value, or only an error's type (protocol.zenoh_transport.abort_reason); None if it said nothing."""
+
+    def __init__(self, message: str, cause: str | None = None) -> None:
+        super().__init__(message if not cause else f"{message}: {cause}")
+        self.cause = cause or None
 
 
 class PeerLost(PeerTimeout):

@@ -20,8 +20,13 @@ declares the node's liveliness token and tracks the others'; when a peer a
 transport needs loses its token (process killed, session closed, lease
 expired), pending and later recv from it raise `PeerLost` within
 `lost_grace_s` instead of waiting for the full timeout.  A party whose program
-fails calls `abort()`, which sends an empty frame (never a valid frame) to its
-peers: they raise PeerAborted at once.
+fails calls `abort(reason)`, which sends an abort frame (ABORT_TAG and the reason; never a valid frame,
+which starts with framing.MAGIC) to its peers: they raise PeerAborted at once, carrying the reason.  The
+reason is `abort_reason(exc)`: the first failure's engine-error text with the party it happened at
+(an engine error names parties and ops, never a share value), or only an error's type; a party aborting
+because a peer aborted passes the peer's reason on, so every party of the session, and so the client,
+learns the original cause ("party 0 aborted ...: at party 1: party 2 left the network ...").  An empty
+frame is an abort without a reason.
 
 Measurements (scripts/zenoh_bench.py: two processes on 127.0.0.1, ZenohTransport
 on both ends, so Python-side copies and callbacks are included; 2-core
@@ -77,6 +82,28 @@ from protocol.transport import NUM_PARTIES
 KEY_ROOT = "privswarm"
 DEFAULT_READY_TIMEOUT_S = 30.0
 DEFAULT_LOST_GRACE_S = 0.5
+ABORT_TAG = b"\x00abort\x00"
+"""An abort frame: this tag, then the reason in UTF-8 (a valid frame starts with framing.MAGIC, b"PS")."""
+MAX_ABORT_REASON = 400
+"""Characters of an abort's reason kept, sent or received (an error message, not data)."""
+_UNPRINTABLE = re.compile(r"[^\x20-\x7e]")
+
+
+def _clean_reason(text: str) -> str:
+    """Printable ASCII, at most MAX_ABORT_REASON characters: what an abort's reason may carry on or off the wire."""
+    return _UNPRINTABLE.sub("?", text)[:MAX_ABORT_REASON]
+
+
+def abort_reason(party: int, exc: BaseException) -> str:
+    """What party `party` tells its peers when it gives up on a session because of `exc`: a peer's own
+    reason passed on (the original cause), an engine error's text (ProtocolError: parties and ops, never
+    values) with this party's index, else only the error's type (its message is not known to be free of
+    data; the daemon reports such errors to clients the same way)."""
+    if isinstance(exc, PeerAborted) and exc.cause:
+        return _clean_reason(exc.cause)
+    if isinstance(exc, ProtocolError):
+        return _clean_reason(f"at party {party}: {exc}")
+    return f"at party {party}: internal error ({type(exc).__name__})"
 
 _CHUNK = re.compile(r"^[A-Za-z0-9_\-]+$")
 _HEX32 = re.compile(r"^[0-9a-f]{32}$")
@@ -314,8 +341,8 @@ class ZenohTransport:
             raise ProtocolError("transport closed")
         if to in self._lost:
             raise PeerLost(to, "send")
-        if not frame:
-            raise ProtocolError("refusing to send an empty frame (reserved for abort)")
+        if not frame or frame.startswith(ABORT_TAG):
+            raise ProtocolError("refusing to send an empty or abort-tagged frame (reserved for abort)")
         self._wait_peer(to, self.ready_timeout_s)
         self._pubs[to].put(frame)
 
@@ -337,17 +364,20 @@ class ZenohTransport:
                 raise PeerTimeout(frm, label, timeout_s) from None
             if item is _WAKE:
                 continue
-            if not item:
-                raise PeerAborted(f"party {frm} aborted the session (op '{label}')")
+            if not item or item.startswith(ABORT_TAG):
+                cause = _clean_reason(item[len(ABORT_TAG):].decode("utf-8", "replace")) if item else None
+                raise PeerAborted(f"party {frm} aborted the session (op '{label}')", cause)
             return item
 
-    def abort(self) -> None:
-        """Tell the peers this party gave up on the session (they raise PeerAborted)."""
+    def abort(self, reason: str | None = None) -> None:
+        """Tell the peers this party gave up on the session (they raise PeerAborted carrying `reason`, which
+        must name no secret: use abort_reason)."""
+        frame = ABORT_TAG + _clean_reason(reason).encode() if reason else b""
         for p, pub in list(self._pubs.items()):
             if p in self._lost:
                 continue
             try:
-                pub.put(b"")
+                pub.put(frame)
             except Exception:  # best effort: the session may already be gone
                 pass
 
@@ -397,8 +427,8 @@ def run_party(
                     parameters=parameters)
         ctx.setup()
         return program(ctx, *args)
-    except BaseException:
-        transport.abort()
+    except BaseException as exc:
+        transport.abort(abort_reason(party, exc))
         raise
     finally:
         transport.close()

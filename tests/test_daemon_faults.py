@@ -537,12 +537,14 @@ def test_killed_party_fails_the_request_within_the_timeout_and_restart_recovers(
     error = outcome.get("error")
     assert isinstance(error, MpcRequestError), outcome
     assert re.search(r"secure computation failed: .*(left the network|timed out|aborted)", str(error)), error
+    # whichever survivor's report came first, it names the lost party: a survivor told by the other that the
+    # session was aborted says why (the abort carries the original cause, protocol.zenoh_transport.abort_reason)
+    assert re.search(rf"party {victim} left the network|waiting for party {victim}", str(error)), error
     assert outcome["done"] - killed_at <= OP_TIMEOUT_S + 2.0
     survivors = sorted(set(range(3)) - {victim})
     failures = [daemons.wait_log(i, r"event=batch_failed .*reason=(.*)", OP_TIMEOUT_S + 2, since=marks[i]).group(1)
                 for i in survivors]
-    # at least one survivor names the lost party (the other may have been told by it: aborted)
-    assert any(f"party {victim}" in reason for reason in failures), failures
+    assert all(f"party {victim}" in reason for reason in failures), failures
     assert all(daemons.alive(i) for i in survivors)
     # restart the killed party: the next request succeeds
     daemons.start((victim,))
