@@ -49,6 +49,12 @@ RANGEFINDER_ORIGIN_FLU = (0.0, 0.0, 0.02)  # x2.xml's "imu" site: sensors sit 2 
 # What other UAVs' rangefinders see of this one: one box around the rotor tips (x +-0.27, y +-0.31, z 0..0.09 m)
 # instead of its nine collision geoms, so ray casting tests one geom per UAV.  Not collidable.
 X2_RAY_PROXY = ((0.27, 0.31, 0.045), (0.0, 0.0, 0.045))
+# The optional forward camera (scenarios.camera): on the nose, just ahead of the front rotor discs (their tips reach
+# x = 0.27 m) so they stay out of the picture, level like the forward rangefinder whose hit it labels.  MuJoCo
+# cameras look along their -z with +y up: xyaxes "0 -1 0 0 0 1" puts the image's right on FLU -y and up on +z.
+CAMERA_POS_FLU = (0.30, 0.0, 0.02)
+CAMERA_XYAXES = (0.0, -1.0, 0.0, 0.0, 0.0, 1.0)
+CAMERA_FOVY_DEG = 60.0  # vertical field of view, a typical small-UAV FPV/inspection camera (e.g. 60-90 deg)
 
 # --- World
 # 200 Hz: x2.xml uses 10 ms; halved so the 100 Hz controller gets two physics steps per tick and a fast contact
@@ -72,6 +78,10 @@ class GeomKind(IntEnum):
 
 def uav_name(i: int) -> str:
     return f"uav{i}"
+
+
+def camera_name(i: int) -> str:
+    return f"uav{i}_camera"
 
 
 def _v(values: object) -> str:
@@ -98,6 +108,8 @@ def _uav_xml(i: int, home_ned: tuple[float, float], yaw_deg: float) -> str:
     for k, p in enumerate(X2_ROTOR_POS):
         lines.append(f'      <site name="{name}_thrust{k + 1}" pos="{_v(p)}"/>')
     lines.append(f'      <site name="{name}_rangefinder" pos="{_v(RANGEFINDER_ORIGIN_FLU)}"/>')
+    lines.append(f'      <camera name="{camera_name(i)}" pos="{_v(CAMERA_POS_FLU)}" xyaxes="{_v(CAMERA_XYAXES)}" '
+                 f'fovy="{CAMERA_FOVY_DEG:g}"/>')
     lines.append("    </body>")
     return "\n".join(lines)
 

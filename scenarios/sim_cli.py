@@ -63,8 +63,21 @@ def run(
                                             "second.")] = 10.0,
     quiet: Annotated[bool, typer.Option("--quiet", help="No per-second status lines (the final report "
                                         "only).")] = False,
+    camera_listen: Annotated[str | None, typer.Option("--camera-listen", help="Render each UAV's forward camera "
+                                                      "(RGB + segmentation, scenarios.camera) and publish the "
+                                                      "frames on Zenoh, listening on this tcp HOST:PORT for the "
+                                                      "nodes (needs offscreen GL: MUJOCO_GL=egl).")] = None,
+    camera_hz: Annotated[float, typer.Option("--camera-hz", min=0.1, max=30.0, help="Camera frames per simulated "
+                                             "second per UAV.")] = 2.0,
 ) -> None:
     """Run the world and print a one-line status per UAV every simulated second."""
+    if camera_listen is not None:
+        from scenarios.camera import rendering_unavailable  # sets MUJOCO_GL=egl unless chosen, before mujoco loads
+
+        reason = rendering_unavailable()
+        if reason is not None:
+            typer.echo(f"swarm-sim: --camera-listen: {reason}", err=True)
+            raise typer.Exit(code=2)
     from scenarios.demo_flight import DemoFlight
     from scenarios.scenario import ScenarioError
     from scenarios.swarm_sim import SwarmSim
@@ -105,6 +118,19 @@ def run(
         from scenarios.trace import TraceWriter
 
         tracer = TraceWriter(trace, sim, trace_hz)
+    camera = None
+    if camera_listen is not None:
+        from scenarios.camera_link import CameraPublisher
+
+        try:
+            camera = CameraPublisher(sim, camera_listen, camera_hz)
+        except Exception as exc:  # zenoh.ZError (port taken, bad address) or ValueError
+            if swarm is not None:
+                swarm.close()
+            _remove(run_keys)
+            typer.echo(f"swarm-sim: camera link on {camera_listen}: {exc}", err=True)
+            raise typer.Exit(code=2) from exc
+        typer.echo(f"camera: {sim.n} forward cameras at {camera_hz:g} Hz, frames on tcp/{camera_listen}")
     status_every = round(1.0 / MAVLINK_SERVICE_S) if swarm is not None else 1
     ticks = 0
 
@@ -114,6 +140,8 @@ def run(
             swarm.service()
         if tracer is not None:
             tracer.maybe_write(s)
+        if camera is not None:
+            camera.maybe_publish(s)
         ticks += 1
         if ticks % status_every:
             return
@@ -143,10 +171,14 @@ def run(
             tracer.close(sim)
         if swarm is not None:
             swarm.close()
+        if camera is not None:
+            camera.close()
         _remove(run_keys)
     if stats is not None:
         typer.echo(f"ran {stats.sim_seconds:.1f} simulated s in {stats.wall_seconds:.1f} wall s "
                    f"({stats.speedup:.1f}x real time); collisions {int(sim.collisions.sum())}")
+    if camera is not None:
+        typer.echo(f"camera: published {camera.frames} frames")
     if swarm is not None:
         for v in swarm.vehicles:
             c = v.counters

@@ -9,12 +9,17 @@ the protocol's own reveal.
 
 from __future__ import annotations
 
-import numpy as np
-import pytest
-import torch
+import os
 
-from protocol.runner import run_local
-from protocol.shares import AShare, BShare
+# MuJoCo picks its GL backend at its first import: headless EGL for the camera tests (scenarios.camera).
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+import torch  # noqa: E402
+
+from protocol.runner import run_local  # noqa: E402
+from protocol.shares import AShare, BShare  # noqa: E402
 
 torch.set_num_threads(1)
 

@@ -37,6 +37,7 @@ apply `on_shutdown` (hold, by default, if airborne), write an ``end`` record and
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import logging
 import math
@@ -180,6 +181,9 @@ class NodeConfig(_Cfg):
     # timing out), an airborne UAV returns home on its own, through the guard (the standard lost-link
     # procedure, as the expert's rule 5 would decide); null: keep flying the last approved plan, then hover.
     lost_link_cycles: Annotated[int, Field(ge=1)] | None = 5
+    # The simulator's camera link (swarm-sim --camera-listen), host:port: the forward camera's segmentation names
+    # what the forward rangefinder hit when the map cannot (uav_node.camera_feed); null: no camera.
+    camera_address: str | None = None
 
     @model_validator(mode="after")
     def _check(self) -> NodeConfig:
@@ -562,6 +566,7 @@ class UavNode:
         self.source = None
         self.executor: Executor | None = None
         self._session = None
+        self.camera = None
         self._records = None
         self._clock_base: float | None = None
         self._snap = None
@@ -676,6 +681,10 @@ class UavNode:
             self.swarm = SwarmLink(self.uav_id, self.scenario.swarm.size, bind, peers, self._beacon_state,
                                    key_dir=None if s.insecure else Path(cfg.key_dir), insecure=s.insecure,
                                    rate_hz=s.rate_hz).start()
+        if cfg.camera_address is not None:
+            from uav_node.camera_feed import CameraFeed
+
+            self.camera = CameraFeed(cfg.camera_address, self.uav_id)
         self.source = self._build_source()
         peers = (lambda: self.swarm.peer_states()) if self.swarm is not None else None
         self.executor = Executor(self.client, self.clock, self.snapshot, peers=peers, index=self.uav_id)
@@ -768,7 +777,7 @@ class UavNode:
             rec.update(decision="mission_ended", timings_ms={k: _r(x) for k, x in timings.items()})
             return rec
         try:
-            obs = self.mission.observation(v, peers, link_pct=self.link.pct)
+            obs = self._observation(v, peers, rec)
             timings["observe"] = (time.perf_counter() - t) * 1e3
             t = time.perf_counter()
             caption = self.captioner.caption(obs)
@@ -873,6 +882,21 @@ class UavNode:
         rec["timings_ms"] = {k: _r(x) for k, x in timings.items()}
         return rec
 
+    def _observation(self, v, peers, rec: dict | None = None):
+        """The mission's observation, the forward hit labelled by the camera when one is configured and fresh
+        (recorded in `rec` as the frame's time and the class at its centre)."""
+        obs = self.mission.observation(v, peers, link_pct=self.link.pct)
+        if self.camera is None:
+            return obs
+        from scenarios.camera import centre_class
+        from uav_node.camera_feed import label_front_hit
+
+        frame = self.camera.latest(v.t if self.config.mission.clock == "vehicle" else None)
+        if rec is not None:
+            rec["camera"] = None if frame is None else {"t_sim": _r(frame.t_sim, 2),
+                                                        "centre": centre_class(frame.seg).name.lower()}
+        return dataclasses.replace(obs, obstacles=label_front_hit(obs.obstacles, frame))
+
     def _fresh_state(self, v, peers, obs):
         """This vehicle's telemetry, the others' beacons and the observation built from them (rangefinder hits,
         the obstacle ahead) as of now; the cycle's own where none is newer or the new one cannot be built.
@@ -885,7 +909,7 @@ class UavNode:
         now = v if now is None else now
         fresh_peers = self.swarm.peer_states() if self.swarm is not None else peers
         try:
-            fresh_obs = self.mission.observation(now, fresh_peers, link_pct=self.link.pct)
+            fresh_obs = self._observation(now, fresh_peers)
         except (ObservationError, ValueError):
             return v, peers, obs
         return now, fresh_peers, fresh_obs
@@ -971,6 +995,10 @@ class UavNode:
         if self._session is not None:
             with contextlib.suppress(Exception):
                 self._session.close()
+        if self.camera is not None:
+            stats["camera"] = {"received": self.camera.received, "rejected": self.camera.rejected}
+            with contextlib.suppress(Exception):
+                self.camera.close()
         if self.client is not None:
             stats["mavlink"] = self.client.counters.as_dict() if hasattr(self.client.counters, "as_dict") else {}
             self.client.close()

@@ -1,0 +1,126 @@
+"""Camera frames between the simulator and the UAV nodes: a fixed binary format and the Zenoh link.
+
+A frame is a 20-byte header then the raw RGB (height x width x 3) and segmentation (height x width) bytes: no
+pickle, no self-describing object format, every field checked against fixed limits before a byte is used. Each
+UAV's frames go on their own key expression (`camera_key`); a node subscribes to its own key only and refuses a
+frame that names another UAV.
+
+The link is a Zenoh peer session over plain TCP: the simulator listens, the nodes dial. Frames are sensor data of
+the simulated airframe, the stand-in for a camera on the vehicle's own bus (as MAVLink telemetry is); nothing
+secret-shared or derived from shares travels here.  Run it on loopback or a private network, as the MAVLink ports.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+
+import numpy as np
+
+from scenarios.camera import MAX_CAMERA_PIXELS, SEG_CLASS_COUNT, CameraFrame
+
+MAGIC = b"PSCF"  # PrivLLMSwarm camera frame
+VERSION = 1
+_HEADER = struct.Struct("<4sBBHHHd")  # magic, version, reserved (0), uav, width, height, simulated time
+HEADER_BYTES = _HEADER.size
+MAX_UAVS = 64  # scenarios.mission_state's swarm limit
+KEY_PREFIX = "privswarm/sim/camera"
+DEFAULT_CAMERA_HZ = 2.0  # a low rate, as the issue asks: enough for a 1 s decision period, ~12 ms of render each
+MAX_CAMERA_HZ = 30.0
+CONNECT_RETRY_MS = (200, 1000)  # a node dialling a simulator that is not up yet: first and longest retry gap
+
+
+class CameraFrameError(ValueError):
+    """A camera message that is not a well-formed frame for this UAV (the message says which check failed)."""
+
+
+def camera_key(uav: int) -> str:
+    return f"{KEY_PREFIX}/uav-{int(uav)}"
+
+
+def encode_frame(frame: CameraFrame) -> bytes:
+    rgb, seg = frame.rgb, frame.seg
+    h, w = seg.shape
+    if rgb.shape != (h, w, 3) or rgb.dtype != np.uint8 or seg.dtype != np.uint8:
+        raise CameraFrameError("a frame is uint8 RGB (h, w, 3) and uint8 segmentation (h, w) of the same size")
+    header = _HEADER.pack(MAGIC, VERSION, 0, frame.uav, w, h, frame.t_sim)
+    return header + np.ascontiguousarray(rgb).tobytes() + np.ascontiguousarray(seg).tobytes()
+
+
+def decode_frame(payload: bytes, expected_uav: int) -> CameraFrame:
+    """Check and decode one frame addressed to `expected_uav`; CameraFrameError on anything else."""
+    if len(payload) < HEADER_BYTES:
+        raise CameraFrameError(f"camera message of {len(payload)} bytes is shorter than the header")
+    magic, version, reserved, uav, w, h, t_sim = _HEADER.unpack_from(payload)
+    if magic != MAGIC or version != VERSION or reserved != 0:
+        raise CameraFrameError("not a camera frame of this version")
+    if uav != expected_uav or uav >= MAX_UAVS:
+        raise CameraFrameError(f"camera frame of uav-{uav} on uav-{expected_uav}'s feed")
+    if not (1 <= w and 1 <= h and w * h <= MAX_CAMERA_PIXELS):
+        raise CameraFrameError(f"camera frame {w}x{h} outside 1..{MAX_CAMERA_PIXELS} pixels")
+    if not (math.isfinite(t_sim) and t_sim >= 0.0):
+        raise CameraFrameError("camera frame time is not a finite simulated time")
+    if len(payload) != HEADER_BYTES + 4 * w * h:
+        raise CameraFrameError(f"camera frame {w}x{h} needs {HEADER_BYTES + 4 * w * h} bytes, got {len(payload)}")
+    body = np.frombuffer(payload, dtype=np.uint8, offset=HEADER_BYTES)
+    rgb = body[:3 * w * h].reshape(h, w, 3).copy()
+    seg = body[3 * w * h:].reshape(h, w).copy()
+    if int(seg.max()) >= SEG_CLASS_COUNT:
+        raise CameraFrameError("camera frame has segmentation labels outside the known classes")
+    return CameraFrame(int(uav), float(t_sim), rgb, seg)
+
+
+def link_config(*, listen: str | None = None, connect: str | None = None):
+    """The zenoh.Config of the camera link: a peer listening (simulator) or dialling (node) one tcp host:port."""
+    import json
+
+    import zenoh
+
+    from protocol.zenoh_config import NodeSettings
+
+    tcp = NodeSettings(insecure=True, name="camera link")  # for its host:port -> "tcp/host:port" check only
+    doc = {
+        "mode": "peer",
+        "listen": {"endpoints": [tcp.endpoint(listen)] if listen else [], "exit_on_failure": True},
+        "connect": {"endpoints": [tcp.endpoint(connect)] if connect else [], "timeout_ms": -1,
+                    "exit_on_failure": False,
+                    "retry": {"period_init_ms": CONNECT_RETRY_MS[0], "period_max_ms": CONNECT_RETRY_MS[1],
+                              "period_increase_factor": 2}},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "adminspace": {"enabled": False},
+    }
+    return zenoh.Config.from_json5(json.dumps(doc))
+
+
+class CameraPublisher:
+    """The simulator's side: renders every UAV's camera at `hz` simulated frames per second and publishes them.
+
+    Call `maybe_publish(sim)` from the simulation thread (the GL context lives there) after each tick.
+    """
+
+    def __init__(self, sim, listen: str, hz: float = DEFAULT_CAMERA_HZ, width: int | None = None,
+                 height: int | None = None) -> None:
+        import zenoh
+
+        from scenarios.camera import CAMERA_HEIGHT, CAMERA_WIDTH, CameraRig
+
+        if not 0 < hz <= MAX_CAMERA_HZ:
+            raise ValueError(f"camera rate must be within (0, {MAX_CAMERA_HZ}] frames per second")
+        self.rig = CameraRig(sim.world, width or CAMERA_WIDTH, height or CAMERA_HEIGHT)
+        self.period_s = 1.0 / hz
+        self._next_t = 0.0
+        self.session = zenoh.open(link_config(listen=listen))
+        self._pubs = [self.session.declare_publisher(camera_key(i)) for i in range(sim.n)]
+        self.frames = 0
+
+    def maybe_publish(self, sim) -> None:
+        if sim.time + 1e-9 < self._next_t:
+            return
+        self._next_t = sim.time + self.period_s
+        for i, pub in enumerate(self._pubs):
+            pub.put(encode_frame(self.rig.frame(sim.data, i, sim.time)))
+            self.frames += 1
+
+    def close(self) -> None:
+        self.rig.close()
+        self.session.close()

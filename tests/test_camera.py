@@ -1,0 +1,230 @@
+"""The optional forward camera: MuJoCo renders each UAV's RGB + segmentation view, the simulator publishes it on
+Zenoh, and the node labels what its forward rangefinder hit from the view (scenarios.camera, camera_link,
+uav_node.camera_feed).  Real renders (headless EGL), real Zenoh sessions and a real swarm-sim process."""
+
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import time
+from dataclasses import replace
+from types import MappingProxyType
+
+import mujoco
+import numpy as np
+import pytest
+
+from protocol.bench_processes import free_addresses
+from scenarios.camera import (
+    CAMERA_HEIGHT,
+    CAMERA_WIDTH,
+    CameraFrame,
+    CameraRig,
+    SegClass,
+    centre_class,
+    rendering_unavailable,
+)
+from scenarios.camera_link import CameraFrameError, camera_key, decode_frame, encode_frame, link_config
+from scenarios.demo import script
+from scenarios.frames import ned_to_mj
+from scenarios.mission_state import ObstacleKind as HitKind
+from scenarios.mjcf import camera_name
+from scenarios.scenario import ObstacleKind, parse_scenario
+from scenarios.swarm_sim import SwarmSim
+from uav_node import commands as c
+
+NO_GL = rendering_unavailable()
+needs_gl = pytest.mark.skipif(NO_GL is not None, reason=NO_GL or "")
+AHEAD_M = 4.0  # the obstacle's centre ahead of the camera in the render tests (urban-4's mast M1 is 6.5 m ahead)
+
+
+def _put_obstacle_ahead(sim: SwarmSim, k: int, uav: int, ahead_m: float) -> None:
+    """Move moving obstacle k's centre to `ahead_m` in front of UAV `uav`'s camera, at the camera's height (the UAV
+    is on its pad facing its home yaw)."""
+    mujoco.mj_forward(sim.model, sim.data)
+    cam = sim.data.cam_xpos[sim.model.camera(camera_name(uav)).id]
+    yaw = math.radians(sim.scenario.swarm.home_yaw_deg)
+    ahead = ned_to_mj((ahead_m * math.cos(yaw), ahead_m * math.sin(yaw), 0.0))
+    sim.data.mocap_pos[sim.world.obstacle_mocap_ids[k]] = cam + ahead
+    mujoco.mj_forward(sim.model, sim.data)
+
+
+def _kinds(sim: SwarmSim) -> dict[ObstacleKind, int]:
+    return {o.kind: k for k, o in reversed(list(enumerate(sim.scenario.dynamic_obstacles)))}
+
+
+@needs_gl
+def test_the_forward_camera_sees_and_labels_what_is_in_front_of_the_uav():
+    sim = SwarmSim("urban-4")
+    rig = CameraRig(sim.world)
+    try:
+        kinds = _kinds(sim)
+        car, aircraft = kinds[ObstacleKind.GROUND_VEHICLE], kinds[ObstacleKind.CROSSING_AIRCRAFT]
+        mujoco.mj_forward(sim.model, sim.data)
+        before = rig.frame(sim.data, 0, sim.time)
+        assert before.rgb.shape == (CAMERA_HEIGHT, CAMERA_WIDTH, 3) and before.seg.shape == (CAMERA_HEIGHT,
+                                                                                             CAMERA_WIDTH)
+        assert centre_class(before.seg) not in (SegClass.GROUND_VEHICLE, SegClass.AIRCRAFT)
+
+        _put_obstacle_ahead(sim, car, 0, AHEAD_M)
+        seen = rig.frame(sim.data, 0, sim.time)
+        assert centre_class(seen.seg) is SegClass.GROUND_VEHICLE
+        h, w = seen.seg.shape
+        r, g, b = seen.rgb[h // 2, w // 2].astype(int)
+        assert r > g and r > b  # the car is red (scenarios.mjcf), so the RGB image shows it where the labels do
+
+        _put_obstacle_ahead(sim, car, 0, 500.0)  # gone
+        _put_obstacle_ahead(sim, aircraft, 0, AHEAD_M)
+        assert centre_class(rig.frame(sim.data, 0, sim.time).seg) is SegClass.AIRCRAFT
+    finally:
+        rig.close()
+
+
+def _frame(uav: int = 1, t: float = 3.5, w: int = 6, h: int = 4) -> CameraFrame:
+    rng = np.random.default_rng(uav)
+    return CameraFrame(uav, t, rng.integers(0, 256, (h, w, 3), dtype=np.uint8),
+                       rng.integers(0, len(SegClass), (h, w), dtype=np.uint8))
+
+
+def test_frames_round_trip_and_malformed_ones_are_refused():
+    f = _frame()
+    got = decode_frame(encode_frame(f), 1)
+    assert got.uav == 1 and got.t_sim == f.t_sim
+    assert np.array_equal(got.rgb, f.rgb) and np.array_equal(got.seg, f.seg)
+    wire = encode_frame(f)
+    bad = {
+        "short": wire[:10],
+        "magic": b"XXXX" + wire[4:],
+        "truncated": wire[:-1],
+        "padded": wire + b"\0",
+        "labels": wire[:-1] + bytes([200]),
+        "huge": wire[:8] + (60000).to_bytes(2, "little") + (60000).to_bytes(2, "little") + wire[12:],
+        "time": encode_frame(replace(f, t_sim=float("nan"))),
+    }
+    for name, payload in bad.items():
+        with pytest.raises(CameraFrameError):
+            decode_frame(payload, 1)
+        assert name
+    with pytest.raises(CameraFrameError, match="uav-1 on uav-2"):
+        decode_frame(wire, 2)
+
+
+def _free_tcp_address() -> str:
+    return free_addresses(1)[0]
+
+
+def _wait(predicate, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.05)
+    return predicate()
+
+
+@needs_gl
+def test_swarm_sim_publishes_each_uav_its_own_frames(tmp_path):
+    from uav_node.camera_feed import CameraFeed
+
+    address = _free_tcp_address()
+    sim = subprocess.Popen([script("swarm-sim"), "run", "--scenario", "urban-2", "--idle", "--insecure-mavlink",
+                            "--base-port", "0", "--duration", "60", "--quiet", "--camera-listen", address,
+                            "--camera-hz", "4"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                           env=dict(os.environ, OMP_NUM_THREADS="1"))
+    feed = None
+    try:
+        feed = CameraFeed(address, 1)
+        assert _wait(lambda: feed.received >= 3, 60.0), "no camera frames from swarm-sim"
+        first = feed.latest()
+        assert first is not None and first.uav == 1 and first.rgb.shape == (CAMERA_HEIGHT, CAMERA_WIDTH, 3)
+        assert feed.rejected == 0
+        assert _wait(lambda: feed.latest() is not None and feed.latest().t_sim > first.t_sim, 10.0)
+        assert _wait(lambda: feed.received >= 6, 30.0)
+        assert feed.rejected == 0  # uav-0's frames, published beside these, never reach uav-1's feed
+    finally:
+        if feed is not None:
+            feed.close()
+        sim.terminate()
+        out, _ = sim.communicate(timeout=30)
+    assert "camera: 2 forward cameras at 4 Hz" in out
+    assert "camera: published" in out
+
+
+def test_a_feed_refuses_and_counts_malformed_frames_and_other_uavs_frames_and_keeps_the_good_one():
+    import zenoh
+
+    from uav_node.camera_feed import CameraFeed
+
+    address = _free_tcp_address()
+    publisher = zenoh.open(link_config(listen=address))
+    feed = CameraFeed(address, 1)
+    try:
+        pub = publisher.declare_publisher(camera_key(1))
+        good = _frame(uav=1, t=2.0)
+        assert _wait(lambda: (pub.put(encode_frame(good)), feed.received > 0)[1], 15.0)
+        pub.put(b"not a frame")
+        pub.put(encode_frame(_frame(uav=0, t=1e6)))
+        assert _wait(lambda: feed.rejected >= 2, 10.0)
+        assert "uav-0 on uav-1" in (feed.last_error or "")
+        kept = feed.latest()
+        assert kept is not None and kept.t_sim == good.t_sim and np.array_equal(kept.seg, good.seg)
+        assert feed.latest(now_t=2.0 + 5.0) is None  # too old against the vehicle's clock
+    finally:
+        feed.close()
+        publisher.close()
+
+
+@needs_gl
+def test_the_node_takes_the_kind_of_an_unknown_hit_ahead_from_its_camera(tmp_path):
+    """Without the camera an unidentified hit ahead is taken for a crossing aircraft (20 m detour); the camera
+    shows a car there, so the caption says ground vehicle and the expert asks for the car's 5 m."""
+    import zenoh
+
+    from tests.test_uav_node import ALT, WAYPOINT, _node_on_bench, short_scenario
+    from uav_node.camera_feed import CameraFeed
+
+    sim = SwarmSim("urban-4")
+    rig = CameraRig(sim.world)
+    try:
+        _put_obstacle_ahead(sim, _kinds(sim)[ObstacleKind.GROUND_VEHICLE], 0, AHEAD_M)
+        view = rig.frame(sim.data, 0, 4.0)
+    finally:
+        rig.close()
+    assert centre_class(view.seg) is SegClass.GROUND_VEHICLE
+
+    sc = parse_scenario(short_scenario())
+    start = np.array([5.0, 38.0])
+    node = _node_on_bench(tmp_path, sc, "urban-2", (*start, 0.0))
+    node.client.fly((*start, -ALT), 3000)
+    node.mission.command_completed(c.TakeOff(altitude_m=ALT))
+    node.mission.command_completed(c.parse("Form a line formation with 5 m spacing, heading 0 degrees"))
+    yaw = math.atan2(WAYPOINT[1] - start[1], WAYPOINT[0] - start[0])
+    node.client.fly((*start, -ALT), 4000)
+    node.client.tel = replace(node.client.tel, attitude=(0.0, 0.0, yaw), distances=MappingProxyType({0: 6.0}))
+    v = node.snapshot()
+    node.mission.update(v, {})  # en route to the waypoint: the hit is on the path ahead
+
+    rec: dict = {}
+    plain = node._observation(v, {}, rec)
+    assert plain.obstacles["front"].kind is None and "camera" not in rec
+    from scenarios.expert import decide
+    from uav_node.captioner import observation_state
+
+    assert "20 m clearance" in c.render(decide(observation_state(plain)).command)
+
+    address = _free_tcp_address()
+    publisher = zenoh.open(link_config(listen=address))
+    node.camera = CameraFeed(address, 0)
+    try:
+        pub = publisher.declare_publisher(camera_key(0))
+        assert _wait(lambda: (pub.put(encode_frame(view)), node.camera.received > 0)[1], 15.0)
+        obs = node._observation(v, {}, rec)
+    finally:
+        node.camera.close()
+        publisher.close()
+    assert rec["camera"] == {"t_sim": 4.0, "centre": "ground_vehicle"}
+    assert obs.obstacles["front"].kind is HitKind.GROUND_VEHICLE
+    seen, unseen = node.captioner.caption(obs), node.captioner.caption(plain)
+    assert "vehicle" in seen and "vehicle" not in unseen, (seen, unseen)
+    assert "5 m clearance" in c.render(decide(observation_state(obs)).command)
