@@ -29,25 +29,37 @@ def _size_mb(directory: Path) -> float:
     return sum(p.stat().st_size for p in directory.iterdir() if p.is_file()) / 1e6
 
 
-def write_card(model_dir: Path, eval_jsons: list[Path], train_command: str, eval_commands: list[str]) -> Path:
-    model_dir = Path(model_dir)
-    training = json.loads((model_dir / "training.json").read_text())
-    config = json.loads((model_dir / "config.json").read_text())
-    cfg = training["config"]
+def _results(eval_jsons: list[Path]) -> dict[str, dict]:
     results: dict[str, dict] = {}
-    machines = []
     for path in eval_jsons:
         report = json.loads(Path(path).read_text())
         for k, v in report["results"].items():  # the same system on another subset keeps its own row
             results[k if k not in results else f"{k} (n={v['n']})"] = v
-        machines.append(report["machine"])
+    return results
+
+
+def write_card(model_dir: Path, eval_jsons: list[Path], train_command: str, eval_commands: list[str],
+               previous_jsons: list[Path] | None = None) -> Path:
+    """The card; `previous_jsons`: the model this one replaced, evaluated on the same splits, as a second table.
+
+    A `dataset.json` beside the weights ({"note": ...}) says what the run's training data was, when it was
+    more than one `privswarm dataset generate` output.
+    """
+    model_dir = Path(model_dir)
+    training = json.loads((model_dir / "training.json").read_text())
+    config = json.loads((model_dir / "config.json").read_text())
+    cfg = training["config"]
+    results = _results(eval_jsons)
+    data_note = model_dir / "dataset.json"
+    data_lines = [f"- Data: {json.loads(data_note.read_text())['note']}"] if data_note.exists() else []
     n_params = _param_count(model_dir)
     m = training["machine"]
     lines = [
         "# PrivLLMSwarm default command model",
         "",
         "A GPT-2 (transformers `GPT2LMHeadModel`) trained from scratch on the synthetic caption -> command dataset "
-        "(`privswarm dataset generate`, seed 0). It reads one UAV's caption and writes one command of the swarm "
+        "(`privswarm dataset generate`; see Training for the runs' data). It reads one UAV's caption and writes "
+        "one command of the swarm "
         "command language (`docs/commands.md`). The parties serve it under 3-party replicated secret sharing.",
         "",
         "## Shape",
@@ -63,6 +75,7 @@ def write_card(model_dir: Path, eval_jsons: list[Path], train_command: str, eval
         "## Training",
         "",
         f"- Command: `{train_command}`",
+        *data_lines,
         f"- AdamW (lr {cfg['lr']}, weight decay {cfg['weight_decay']}, betas 0.9/0.98), "
         f"{cfg['warmup_ratio']:.0%} warm-up then linear decay, batch {cfg['batch_size']}, dropout {cfg['dropout']}, "
         f"gradient clip {cfg['grad_clip']}; early stopping on validation loss (patience {cfg['patience']} "
@@ -89,6 +102,9 @@ def write_card(model_dir: Path, eval_jsons: list[Path], train_command: str, eval
         lines.append(f"- Targets on the test split (n = {full['n']}): exact match >= 95 %: {100 * em:.2f} % "
                      f"({verdict(em, 0.95)}); parse rate >= 99.5 %: {100 * pr:.2f} % ({verdict(pr, 0.995)}); "
                      f"cosine >= 0.98: {cos:.4f} ({verdict(cos, 0.98)}).")
+    if previous_jsons:
+        lines += ["", "The model this one replaced, evaluated the same way on the same splits:", "",
+                  evaluate.table({f"previous {k}": v for k, v in _results(previous_jsons).items()}), ""]
     agreement = {k: v["agreement_with_secure"] for k, v in results.items() if "agreement_with_secure" in v}
     for k, v in agreement.items():
         lines.append(f"- {k}: the secure output is identical to the MPC-aware plaintext output for {100 * v:.1f} % "

@@ -121,8 +121,10 @@ def card(
     eval_json: list[Path] = typer.Option(..., "--eval-json", help="report(s) written by privswarm eval"),
     train_command: str = typer.Option(..., help="the command line that trained the model"),
     eval_command: list[str] = typer.Option([], "--eval-command", help="the command lines that evaluated it"),
+    previous_json: list[Path] = typer.Option([], "--previous-json",
+                                             help="report(s) of the model this one replaces, on the same splits"),
 ) -> None:
     """Write the model card (README.md) from the run's training and evaluation figures."""
     from command_model.card import write_card
 
-    typer.echo(f"wrote {write_card(model_dir, eval_json, train_command, eval_command)}")
+    typer.echo(f"wrote {write_card(model_dir, eval_json, train_command, eval_command, previous_json)}")

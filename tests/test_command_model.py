@@ -135,6 +135,33 @@ def test_resume_continues_from_the_checkpoint(tiny_run):
     assert more["history"][: len(report["history"])] == report["history"]  # the old run's log is kept, not redone
 
 
+def test_card_states_the_data_note_and_the_replaced_models_figures(tiny_run, tmp_path):
+    from command_model.card import write_card
+
+    root, _, _ = tiny_run
+    run = root / "run"
+    rows = data.read_jsonl(root / "test.jsonl")
+    refs = [r["command"] for r in rows]
+    preds = generate_commands(*load_model(run), [r["caption"] for r in rows])
+    machine = {"cpu": "x", "cores": 1}
+    new = {"model (mpc) / test": evaluate.command_metrics(preds, refs)}
+    old = {"model (mpc) / test": evaluate.command_metrics(["Land"] * len(refs), refs)}
+    for m in (*new.values(), *old.values()):
+        m["cosine"] = m["bertscore_f1"] = {"mean": 0.5}
+    (tmp_path / "new.json").write_text(json.dumps({"results": new, "machine": machine}))
+    (tmp_path / "old.json").write_text(json.dumps({"results": old, "machine": machine}))
+    (run / "dataset.json").write_text(json.dumps({"note": "two seeds, shuffled"}))
+    try:
+        card = write_card(run, [tmp_path / "new.json"], "train it", ["eval it"],
+                          previous_jsons=[tmp_path / "old.json"]).read_text()
+    finally:
+        (run / "dataset.json").unlink()
+    assert "- Data: two seeds, shuffled" in card
+    em_new, em_old = new["model (mpc) / test"]["exact_match"], old["model (mpc) / test"]["exact_match"]
+    assert f"| model (mpc) / test | {len(refs)} | {100 * em_new:.2f} % |" in card
+    assert f"| previous model (mpc) / test | {len(refs)} | {100 * em_old:.2f} % |" in card
+
+
 # -- evaluation metrics ------------------------------------------------------------------
 def test_command_metrics_on_a_hand_checked_set():
     refs = ["Move to position (10, 10, -25) at 5 m/s", "Land",
