@@ -121,7 +121,7 @@ class CameraRig:
         self._cameras = [mujoco.mj_name2id(world.model, mujoco.mjtObj.mjOBJ_CAMERA, camera_name(i))
                          for i in range(world.n)]
         if min(self._cameras, default=0) < 0:
-            raise ValueError("the world has no forward camera per UAV (scenarios.mjcf.camera_name)")
+            raise ValueError("the world has no forward camera per UAV (build it with cameras=True)")
         # Segmentation pixels are (object id, object type); -1 is background.  Index ngeom stands for "no geom".
         self._classes = np.append(geom_classes(world), np.uint8(SegClass.NONE))
 

@@ -88,7 +88,7 @@ def _v(values: object) -> str:
     return " ".join(f"{float(x):.6g}" for x in np.ravel(values))
 
 
-def _uav_xml(i: int, home_ned: tuple[float, float], yaw_deg: float) -> str:
+def _uav_xml(i: int, home_ned: tuple[float, float], yaw_deg: float, camera: bool = False) -> str:
     name = uav_name(i)
     pos = ned_to_mj((home_ned[0], home_ned[1], 0.0))
     quat = yaw_to_mj_quat(np.radians(yaw_deg))
@@ -108,8 +108,9 @@ def _uav_xml(i: int, home_ned: tuple[float, float], yaw_deg: float) -> str:
     for k, p in enumerate(X2_ROTOR_POS):
         lines.append(f'      <site name="{name}_thrust{k + 1}" pos="{_v(p)}"/>')
     lines.append(f'      <site name="{name}_rangefinder" pos="{_v(RANGEFINDER_ORIGIN_FLU)}"/>')
-    lines.append(f'      <camera name="{camera_name(i)}" pos="{_v(CAMERA_POS_FLU)}" xyaxes="{_v(CAMERA_XYAXES)}" '
-                 f'fovy="{CAMERA_FOVY_DEG:g}"/>')
+    if camera:
+        lines.append(f'      <camera name="{camera_name(i)}" pos="{_v(CAMERA_POS_FLU)}" xyaxes="{_v(CAMERA_XYAXES)}" '
+                     f'fovy="{CAMERA_FOVY_DEG:g}"/>')
     lines.append("    </body>")
     return "\n".join(lines)
 
@@ -126,8 +127,9 @@ def _obstacle_xml(k: int, obstacle: DynamicObstacle) -> str:
             f"    </body>")
 
 
-def build_mjcf(scenario: Scenario) -> str:
-    """The MJCF text of the scenario's world."""
+def build_mjcf(scenario: Scenario, cameras: bool = False) -> str:
+    """The MJCF text of the scenario's world (`cameras`: each UAV's forward camera, for scenarios.camera; off,
+    MuJoCo does not pose cameras it does not have every step)."""
     m = scenario.map
     centre = ned_to_mj((m.size_x / 2, m.size_y / 2, 0.0))
     half_extent = np.abs(ned_to_mj((m.size_x / 2 + GROUND_MARGIN_M, m.size_y / 2 + GROUND_MARGIN_M, 0.0)))
@@ -139,7 +141,7 @@ def build_mjcf(scenario: Scenario) -> str:
         world.append(f'    <geom name="building{k}" class="world" type="box" pos="{_v(pos)}" size="{_v(half)}" '
                      f'rgba="0.6 0.6 0.65 1"/>')
     obstacles = [_obstacle_xml(k, o) for k, o in enumerate(scenario.dynamic_obstacles)]
-    uavs = [_uav_xml(i, h, scenario.swarm.home_yaw_deg) for i, h in enumerate(scenario.swarm.homes)]
+    uavs = [_uav_xml(i, h, scenario.swarm.home_yaw_deg, cameras) for i, h in enumerate(scenario.swarm.homes)]
     motors = []
     for i in range(scenario.swarm.size):
         for k, sign in enumerate(X2_YAW_SIGNS):
@@ -236,9 +238,9 @@ def _airframe(model: mujoco.MjModel, body_id: int, actuator_ids: np.ndarray) -> 
     )
 
 
-def build_world(scenario: Scenario) -> World:
+def build_world(scenario: Scenario, cameras: bool = False) -> World:
     """Generate, compile and index the scenario's world."""
-    xml = build_mjcf(scenario)
+    xml = build_mjcf(scenario, cameras)
     model = mujoco.MjModel.from_xml_string(xml)
     n = scenario.swarm.size
     obj = mujoco.mjtObj

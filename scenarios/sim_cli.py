@@ -83,7 +83,7 @@ def run(
     from scenarios.swarm_sim import SwarmSim
 
     try:
-        sim = SwarmSim(scenario, seed=seed)
+        sim = SwarmSim(scenario, seed=seed, cameras=camera_listen is not None)
     except ScenarioError as exc:
         typer.echo(f"swarm-sim: {exc}", err=True)
         raise typer.Exit(code=2) from exc

@@ -99,10 +99,11 @@ class SwarmSim:
     """A scenario's world and swarm; see the module docstring."""
 
     def __init__(self, scenario: Scenario | str | Path, seed: int = 0, *, control_hz: int = CONTROL_HZ,
-                 failsafe: bool = True, limits: Limits | None = None, gains: Gains | None = None) -> None:
+                 failsafe: bool = True, limits: Limits | None = None, gains: Gains | None = None,
+                 cameras: bool = False) -> None:
         self.scenario = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
         self.seed = seed
-        self.world: World = build_world(self.scenario)
+        self.world: World = build_world(self.scenario, cameras)  # cameras: scenarios.camera's forward cameras
         self.model = self.world.model
         self.data = mujoco.MjData(self.model)
         self.n = self.world.n

@@ -56,7 +56,7 @@ def _kinds(sim: SwarmSim) -> dict[ObstacleKind, int]:
 
 @needs_gl
 def test_the_forward_camera_sees_and_labels_what_is_in_front_of_the_uav():
-    sim = SwarmSim("urban-4")
+    sim = SwarmSim("urban-4", cameras=True)
     rig = CameraRig(sim.world)
     try:
         kinds = _kinds(sim)
@@ -79,6 +79,11 @@ def test_the_forward_camera_sees_and_labels_what_is_in_front_of_the_uav():
         assert centre_class(rig.frame(sim.data, 0, sim.time).seg) is SegClass.AIRCRAFT
     finally:
         rig.close()
+
+
+def test_a_world_built_without_cameras_has_none_to_render():
+    with pytest.raises(ValueError, match="cameras=True"):
+        CameraRig(SwarmSim("urban-2").world)
 
 
 def _frame(uav: int = 1, t: float = 3.5, w: int = 6, h: int = 4) -> CameraFrame:
@@ -184,7 +189,7 @@ def test_the_node_takes_the_kind_of_an_unknown_hit_ahead_from_its_camera(tmp_pat
     from tests.test_uav_node import ALT, WAYPOINT, _node_on_bench, short_scenario
     from uav_node.camera_feed import CameraFeed
 
-    sim = SwarmSim("urban-4")
+    sim = SwarmSim("urban-4", cameras=True)
     rig = CameraRig(sim.world)
     try:
         _put_obstacle_ahead(sim, _kinds(sim)[ObstacleKind.GROUND_VEHICLE], 0, AHEAD_M)
