@@ -259,6 +259,11 @@ _LIMB_MASK = (1 << LIMB_BITS) - 1
 _N_LIMBS = 64 // LIMB_BITS
 _MAX_LIMB_INNER = 1 << (53 - 2 * LIMB_BITS - 2)  # (s + 1) * K terms per sum, s + 1 <= 4
 
+LIMB_CHUNK_ELEMENTS = 1 << 22
+"""ring_matmul takes a 2-D right operand larger than this many elements in column slices: its float64 limbs
+(4 x 8 bytes per element, held twice while stacked) would otherwise add ~64 bytes per weight element at once,
+2.5 GB for GPT-2 base's 768 x 50257 LM head; a slice of 2^22 elements keeps that to 256 MiB."""
+
 LIMB_MATMUL_MIN_ROWS = 8
 LIMB_MATMUL_MIN_MACS = 1 << 20
 """Below 8 output rows (e.g. one decode position) or 2^20 multiply-adds torch's int64 kernel is
@@ -283,6 +288,15 @@ def ring_matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     if a.dim() < 2 or b.dim() < 2 or rows < LIMB_MATMUL_MIN_ROWS or k * _N_LIMBS > _MAX_LIMB_INNER \
             or rows * k * b.shape[-1] < LIMB_MATMUL_MIN_MACS:
         return a @ b
+    n = b.shape[-1]
+    if b.dim() == 2 and k * n > LIMB_CHUNK_ELEMENTS:  # a large weight: its limb copies a slice at a time
+        step = max(1, LIMB_CHUNK_ELEMENTS // k)
+        return torch.cat([_limb_matmul(a, b[:, j:j + step]) for j in range(0, n, step)], dim=-1)
+    return _limb_matmul(a, b)
+
+
+def _limb_matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    k = a.shape[-1]
     al = _limbs(a)
     b_rev = torch.cat(_limbs(b)[::-1], dim=-2)  # [B_3; B_2; B_1; B_0]
     out: torch.Tensor | None = None
