@@ -3,7 +3,8 @@
 Random weights of the named shape (seeded, so every party process rebuilds the
 same model), or a saved model directory given as the config (the shipped command
 model: `--config command_model/default`, compared with its MPC-aware plaintext
-run), shared by party 0 as the model owner; a batch of random prompt one-hots
+run).  With separate processes the model owner shares it beforehand and each party loads its own share file,
+as the daemons do (in process, party 0 shares it online); a batch of random prompt one-hots
 shared by party 1 (standing in for the UAVs).  Reports prefill seconds, seconds
 per generated token, rounds and bytes per party by phase (embedding, attention,
 MLP, LayerNorm, LM head, argmax), peak RSS, and plaintext transformers'
@@ -92,19 +93,28 @@ def _op_of(path: str) -> str:
 
 
 def _party_program(party: Party, config: str, prompt_len: int, new_tokens: int, public: bool,
-                   batch: int = 1) -> dict:
+                   batch: int = 1, prepared: dict | None = None) -> dict:
+    """One party's run.  `prepared` (separate processes): {"model_dir", "share_dir"} written by the model owner
+    beforehand, so each party loads only its own share file (or, public, the model), as the daemons do, and its
+    peak RSS is a deployed party's; without it every party rebuilds the model and party 0 shares it online."""
     from parties.gpt2 import GPT2Shape, SecureGPT2
 
     torch.set_num_threads(1)
-    model = build_model(config)
-    weights = _weights(model)
-    del model
-    if public:
-        shared = weights
+    if prepared is not None:
+        from parties.weights import load_party_weights, public_weights
+
+        shared = public_weights(prepared["model_dir"]) if public else \
+            load_party_weights(party, prepared["share_dir"])[1]
     else:
-        with party.label("weights"):
-            shared = {k: io.share_from_party(party, 0, v, v.shape) for k, v in weights.items()}
-    del weights
+        model = build_model(config)
+        weights = _weights(model)
+        del model
+        if public:
+            shared = weights
+        else:
+            with party.label("weights"):
+                shared = {k: io.share_from_party(party, 0, v, v.shape) for k, v in weights.items()}
+        del weights
     ids = _prompt(config, prompt_len, batch)
     vocab = _shape(config)["vocab_size"]
     onehot = torch.nn.functional.one_hot(ids, vocab).to(torch.int64)
@@ -172,8 +182,8 @@ def _process_entry(spec: dict, stack: contextlib.ExitStack) -> dict:
     party = spec["party"]
     session, presence = open_party_session(spec, stack, party, spec["addresses"], tls=True)
     return run_party(session, DEPLOYMENT, bytes.fromhex(spec["sid"]), party, _party_program, spec["config"],
-                     spec["prompt"], spec["new_tokens"], spec["public"], spec["batch"], presence=presence,
-                     timeout_s=900.0)
+                     spec["prompt"], spec["new_tokens"], spec["public"], spec["batch"], spec.get("prepared"),
+                     presence=presence, timeout_s=900.0)
 
 
 def run_gpt2_benchmark(config: str = "small", prompt_len: int = 32, new_tokens: int = 16, parties: str = "processes",
@@ -197,10 +207,11 @@ def run_gpt2_benchmark(config: str = "small", prompt_len: int = 32, new_tokens: 
 
         with tempfile.TemporaryDirectory(prefix="privswarm-bench-gpt2-") as tmp:
             pki = dev_pki(Path(tmp) / "pki")
+            prepared = _prepare_weights(config, Path(tmp), public_weights)
             addresses, sid = free_addresses(3), new_session_id().hex()
             specs = [{"party": i, "addresses": addresses, "sid": sid, "pki": pki, "config": config,
-                      "prompt": prompt_len, "new_tokens": new_tokens, "public": public_weights, "batch": batch}
-                     for i in range(3)]
+                      "prompt": prompt_len, "new_tokens": new_tokens, "public": public_weights, "batch": batch,
+                      "prepared": prepared} for i in range(3)]
             results = run_party_processes("parties.bench_gpt2:_process_entry", specs, Path(tmp), timeout_s=3600.0)
     else:
         raise ValueError("parties must be 'inprocess' or 'processes'")
@@ -209,6 +220,20 @@ def run_gpt2_benchmark(config: str = "small", prompt_len: int = 32, new_tokens: 
     report["wall_s"] = time.perf_counter() - started
     _print(report)
     return write_report(report, json_path)
+
+
+def _prepare_weights(config: str, tmp: Path, public: bool) -> dict[str, str]:
+    """The model owner's offline step: the model directory (saved here for a random shape) and, unless public,
+    its shares (`privswarm model share`)."""
+    from parties.weights import share_model
+
+    model_dir = Path(config) if _is_model_dir(config) else tmp / "model"
+    if not _is_model_dir(config):
+        build_model(config).save_pretrained(model_dir, safe_serialization=True)
+    share_dir = tmp / "shares"
+    if not public:
+        share_model(model_dir, share_dir)
+    return {"model_dir": str(model_dir), "share_dir": str(share_dir)}
 
 
 def _summarise(config, prompt_len, new_tokens, parties, public, results, plain) -> dict:

@@ -6,16 +6,20 @@ import json
 import os
 import subprocess
 
+import pytest
+
 from scenarios.demo import script
 
 BATCH = 2
 NEW_TOKENS = 2
 
 
-def test_bench_gpt2_runs_a_batch_of_prompts_and_reports_each_row(tmp_path):
+@pytest.mark.parametrize("parties", ["inprocess", "processes"])
+def test_bench_gpt2_runs_a_batch_of_prompts_and_reports_each_row(tmp_path, parties):
+    """In process party 0 shares the weights online; as processes each party loads its own share file."""
     out = tmp_path / "gpt2.json"
     run = subprocess.run([script("privswarm"), "bench", "gpt2", "--config", "tiny", "--prompt", "4", "--new-tokens",
-                          str(NEW_TOKENS), "--batch", str(BATCH), "--parties", "inprocess", "--json", str(out)],
+                          str(NEW_TOKENS), "--batch", str(BATCH), "--parties", parties, "--json", str(out)],
                          capture_output=True, text=True, timeout=600, env=dict(os.environ, OMP_NUM_THREADS="1"))
     assert run.returncode == 0, run.stderr[-2000:]
     assert f"prompt 4 tokens x {BATCH}" in run.stdout
@@ -25,6 +29,7 @@ def test_bench_gpt2_runs_a_batch_of_prompts_and_reports_each_row(tmp_path):
     assert all(len(row) == NEW_TOKENS for row in report["secure"]["tokens"])
     assert len(report["plaintext_transformers"]["tokens"]) == BATCH
     assert report["secure"]["rounds_total"] > 0
+    assert len(report["secure"]["peak_rss_mb_per_party"]) == 3
 
 
 def test_bench_gpt2_refuses_a_batch_with_netem():
