@@ -14,6 +14,7 @@ prefill and per-token time on the same weights in the same run.
 from __future__ import annotations
 
 import contextlib
+import os
 import resource
 import statistics
 import tempfile
@@ -260,6 +261,9 @@ def _summarise(config, prompt_len, new_tokens, parties, public, results, plain) 
     prefill_bytes = sum(sum(v["bytes_per_party"]) for k, v in table.items() if k.startswith("prefill"))
     machine = machine_facts()
     machine["parties"] = "3 processes, zenoh mTLS on 127.0.0.1" if parties == "processes" else "3 threads in process"
+    if parties == "processes":
+        machine["transport"] = "zenoh 1.x peers, mutual TLS, loopback"
+    machine["load_average_at_end"] = list(os.getloadavg())
     return {
         "machine": machine,
         "config": {"name": config, **_shape(config)},
