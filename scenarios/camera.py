@@ -33,11 +33,12 @@ if "mujoco" not in sys.modules:
 
 import mujoco  # noqa: E402 - after choosing the GL backend
 
-from scenarios.mjcf import GeomKind, World, camera_name  # noqa: E402
+from scenarios.mjcf import GROUP_UAV, GeomKind, World, camera_name  # noqa: E402
 from scenarios.scenario import ObstacleKind  # noqa: E402
 
 CAMERA_WIDTH, CAMERA_HEIGHT = 96, 72  # 4:3; at 2 Hz x 16 UAVs ~0.9 MB/s of frames, small enough for loopback Zenoh
 MAX_CAMERA_PIXELS = 640 * 480  # the largest frame the wire format accepts (VGA)
+CENTRE_PATCH_FRACTION = 0.1  # the central patch that must agree with the centre pixel: 10 x 8 pixels at 96 x 72
 
 
 class SegClass(IntEnum):
@@ -62,6 +63,7 @@ class CameraFrame:
     t_sim: float  # simulated seconds
     rgb: np.ndarray  # (height, width, 3) uint8
     seg: np.ndarray  # (height, width) uint8 SegClass values
+    centre_depth_m: float = float("inf")  # depth of the centre pixel (along the optical axis); inf: nothing
 
     @property
     def width(self) -> int:
@@ -111,42 +113,63 @@ class CameraRig:
         if width * height > MAX_CAMERA_PIXELS or width < 1 or height < 1:
             raise ValueError(f"camera frame {width}x{height} outside 1..{MAX_CAMERA_PIXELS} pixels")
         self.world = world
-        self._rgb = mujoco.Renderer(world.model, height, width)
-        self._seg = mujoco.Renderer(world.model, height, width)
-        self._seg.enable_segmentation_rendering()
-        for renderer in (self._rgb, self._seg):  # software GL (Mesa llvmpipe): shadows and reflections cost ~10x
-            for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
-                         mujoco.mjtRndFlag.mjRND_SKYBOX):
-                renderer.scene.flags[flag] = 0
         self._cameras = [mujoco.mj_name2id(world.model, mujoco.mjtObj.mjOBJ_CAMERA, camera_name(i))
                          for i in range(world.n)]
         if min(self._cameras, default=0) < 0:
             raise ValueError("the world has no forward camera per UAV (build it with cameras=True)")
         # Segmentation pixels are (object id, object type); -1 is background.  Index ngeom stands for "no geom".
         self._classes = np.append(geom_classes(world), np.uint8(SegClass.NONE))
+        # The UAVs' solid parts are in geom group GROUP_UAV, which MuJoCo does not draw by default: without it
+        # another UAV ahead would be invisible (its visual-only core is transparent).
+        self._option = mujoco.MjvOption()
+        self._option.geomgroup[GROUP_UAV] = 1
+        self._rgb = self._seg = None
+        try:
+            self._rgb = mujoco.Renderer(world.model, height, width)
+            self._seg = mujoco.Renderer(world.model, height, width)
+        except Exception:
+            self.close()
+            raise
+        self._seg.enable_segmentation_rendering()
+        for renderer in (self._rgb, self._seg):  # software GL (Mesa llvmpipe): shadows and reflections cost ~10x
+            for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
+                         mujoco.mjtRndFlag.mjRND_SKYBOX):
+                renderer.scene.flags[flag] = 0
+        self._geomid = np.zeros(1, dtype=np.int32)
 
     def frame(self, data: mujoco.MjData, uav: int, t_sim: float) -> CameraFrame:
         """UAV `uav`'s view in `data` (positions as of the last mj_forward/mj_step)."""
         cam = self._cameras[uav]
-        self._rgb.update_scene(data, camera=cam)
+        self._rgb.update_scene(data, camera=cam, scene_option=self._option)
         rgb = self._rgb.render().copy()
-        self._seg.update_scene(data, camera=cam)
+        self._seg.update_scene(data, camera=cam, scene_option=self._option)
         ids = self._seg.render()
         geom = np.where(ids[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), ids[..., 0], -1)
         geom = np.where(geom < 0, len(self._classes) - 1, geom)
-        return CameraFrame(uav, float(t_sim), rgb, self._classes[geom])
+        return CameraFrame(uav, float(t_sim), rgb, self._classes[geom], self._centre_depth(data, uav, cam))
+
+    def _centre_depth(self, data: mujoco.MjData, uav: int, cam: int) -> float:
+        """The centre pixel's depth, ray-cast along the optical axis (what a depth image's centre would hold)."""
+        axis = -data.cam_xmat[cam].reshape(3, 3)[:, 2]  # MuJoCo cameras look along their -z
+        group = np.array([1, 1, 0, 1, 0, 0], dtype=np.uint8)  # world, obstacles, UAV solids: what is drawn
+        d = mujoco.mj_ray(self.world.model, data, data.cam_xpos[cam], axis, group, 1,
+                          int(self.world.body_ids[uav]), self._geomid)
+        return float(d) if d >= 0 else float("inf")
 
     def close(self) -> None:
-        self._rgb.close()
-        self._seg.close()
+        for renderer in (self._rgb, self._seg):
+            if renderer is not None:
+                renderer.close()
+        self._rgb = self._seg = None
 
 
-def centre_class(seg: np.ndarray, fraction: float = 0.1) -> SegClass:
-    """What the middle of a segmentation frame shows (the forward rangefinder's ray is the optical axis): the most
-    common class of the central patch, `fraction` of each side, ignoring sky; NONE when it is all sky."""
+def centre_class(seg: np.ndarray, fraction: float = CENTRE_PATCH_FRACTION) -> SegClass:
+    """What the middle of a segmentation frame shows (the forward rangefinder's ray is the optical axis): the class
+    of the centre pixel when the central patch (`fraction` of each side) agrees with it by majority, else NONE (an
+    edge between two objects, or sky)."""
     h, w = seg.shape
     dh, dw = max(1, round(h * fraction / 2)), max(1, round(w * fraction / 2))
     patch = seg[h // 2 - dh:h // 2 + dh, w // 2 - dw:w // 2 + dw].ravel()
     counts = np.bincount(patch, minlength=SEG_CLASS_COUNT)[:SEG_CLASS_COUNT]
-    counts[SegClass.NONE] = 0
-    return SegClass(int(np.argmax(counts))) if counts.any() else SegClass.NONE
+    centre = int(seg[h // 2, w // 2])
+    return SegClass(centre) if 2 * counts[centre] > patch.size else SegClass.NONE

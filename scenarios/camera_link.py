@@ -1,6 +1,6 @@
 """Camera frames between the simulator and the UAV nodes: a fixed binary format and the Zenoh link.
 
-A frame is a 20-byte header then the raw RGB (height x width x 3) and segmentation (height x width) bytes: no
+A frame is a 28-byte header then the raw RGB (height x width x 3) and segmentation (height x width) bytes: no
 pickle, no self-describing object format, every field checked against fixed limits before a byte is used. Each
 UAV's frames go on their own key expression (`camera_key`); a node subscribes to its own key only and refuses a
 frame that names another UAV.
@@ -21,8 +21,9 @@ from scenarios.camera import MAX_CAMERA_PIXELS, SEG_CLASS_COUNT, CameraFrame
 
 MAGIC = b"PSCF"  # PrivLLMSwarm camera frame
 VERSION = 1
-_HEADER = struct.Struct("<4sBBHHHd")  # magic, version, reserved (0), uav, width, height, simulated time
+_HEADER = struct.Struct("<4sBBHHHdd")  # magic, version, reserved (0), uav, width, height, sim time, centre depth
 HEADER_BYTES = _HEADER.size
+MAX_FRAME_BYTES = HEADER_BYTES + 4 * MAX_CAMERA_PIXELS  # RGB (3 bytes) + label (1 byte) per pixel
 MAX_UAVS = 64  # scenarios.mission_state's swarm limit
 KEY_PREFIX = "privswarm/sim/camera"
 DEFAULT_CAMERA_HZ = 2.0  # a low rate, as the issue asks: enough for a 1 s decision period, ~12 ms of render each
@@ -43,7 +44,7 @@ def encode_frame(frame: CameraFrame) -> bytes:
     h, w = seg.shape
     if rgb.shape != (h, w, 3) or rgb.dtype != np.uint8 or seg.dtype != np.uint8:
         raise CameraFrameError("a frame is uint8 RGB (h, w, 3) and uint8 segmentation (h, w) of the same size")
-    header = _HEADER.pack(MAGIC, VERSION, 0, frame.uav, w, h, frame.t_sim)
+    header = _HEADER.pack(MAGIC, VERSION, 0, frame.uav, w, h, frame.t_sim, frame.centre_depth_m)
     return header + np.ascontiguousarray(rgb).tobytes() + np.ascontiguousarray(seg).tobytes()
 
 
@@ -51,7 +52,7 @@ def decode_frame(payload: bytes, expected_uav: int) -> CameraFrame:
     """Check and decode one frame addressed to `expected_uav`; CameraFrameError on anything else."""
     if len(payload) < HEADER_BYTES:
         raise CameraFrameError(f"camera message of {len(payload)} bytes is shorter than the header")
-    magic, version, reserved, uav, w, h, t_sim = _HEADER.unpack_from(payload)
+    magic, version, reserved, uav, w, h, t_sim, depth = _HEADER.unpack_from(payload)
     if magic != MAGIC or version != VERSION or reserved != 0:
         raise CameraFrameError("not a camera frame of this version")
     if uav != expected_uav or uav >= MAX_UAVS:
@@ -60,6 +61,8 @@ def decode_frame(payload: bytes, expected_uav: int) -> CameraFrame:
         raise CameraFrameError(f"camera frame {w}x{h} outside 1..{MAX_CAMERA_PIXELS} pixels")
     if not (math.isfinite(t_sim) and t_sim >= 0.0):
         raise CameraFrameError("camera frame time is not a finite simulated time")
+    if not depth >= 0.0:  # also refuses NaN; +inf (nothing on the axis) is allowed
+        raise CameraFrameError("camera frame centre depth is negative or not a number")
     if len(payload) != HEADER_BYTES + 4 * w * h:
         raise CameraFrameError(f"camera frame {w}x{h} needs {HEADER_BYTES + 4 * w * h} bytes, got {len(payload)}")
     body = np.frombuffer(payload, dtype=np.uint8, offset=HEADER_BYTES)
@@ -67,7 +70,7 @@ def decode_frame(payload: bytes, expected_uav: int) -> CameraFrame:
     seg = body[3 * w * h:].reshape(h, w).copy()
     if int(seg.max()) >= SEG_CLASS_COUNT:
         raise CameraFrameError("camera frame has segmentation labels outside the known classes")
-    return CameraFrame(int(uav), float(t_sim), rgb, seg)
+    return CameraFrame(int(uav), float(t_sim), rgb, seg, float(depth))
 
 
 def link_config(*, listen: str | None = None, connect: str | None = None):
@@ -88,14 +91,19 @@ def link_config(*, listen: str | None = None, connect: str | None = None):
                               "period_increase_factor": 2}},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
         "adminspace": {"enabled": False},
+        # Nothing larger than the largest valid frame is even reassembled.
+        "transport": {"link": {"rx": {"max_message_size": MAX_FRAME_BYTES}}},
     }
     return zenoh.Config.from_json5(json.dumps(doc))
 
 
 class CameraPublisher:
-    """The simulator's side: renders every UAV's camera at `hz` simulated frames per second and publishes them.
+    """The simulator's side: renders each UAV's camera at `hz` simulated frames per second and publishes it.
 
-    Call `maybe_publish(sim)` from the simulation thread (the GL context lives there) after each tick.
+    Call `maybe_publish(sim)` from the simulation thread (the GL context lives there) after each tick.  It renders
+    at most one UAV per call, the UAVs' frame times staggered over the period, so a tick never stalls for the
+    whole swarm's renders (16 x ~12 ms would hold MAVLink servicing for ~0.2 s); the rate a swarm can get is
+    therefore at most one frame per tick in all.
     """
 
     def __init__(self, sim, listen: str, hz: float = DEFAULT_CAMERA_HZ, width: int | None = None,
@@ -106,21 +114,27 @@ class CameraPublisher:
 
         if not 0 < hz <= MAX_CAMERA_HZ:
             raise ValueError(f"camera rate must be within (0, {MAX_CAMERA_HZ}] frames per second")
-        self.rig = CameraRig(sim.world, width or CAMERA_WIDTH, height or CAMERA_HEIGHT)
         self.period_s = 1.0 / hz
-        self._next_t = 0.0
-        self.session = zenoh.open(link_config(listen=listen))
-        self._pubs = [self.session.declare_publisher(camera_key(i)) for i in range(sim.n)]
+        self._due = [i * self.period_s / sim.n for i in range(sim.n)]
+        self.rig = CameraRig(sim.world, width or CAMERA_WIDTH, height or CAMERA_HEIGHT)
+        try:
+            self.session = zenoh.open(link_config(listen=listen))
+            self._pubs = [self.session.declare_publisher(camera_key(i)) for i in range(sim.n)]
+        except Exception:
+            self.rig.close()
+            raise
         self.frames = 0
 
     def maybe_publish(self, sim) -> None:
-        if sim.time + 1e-9 < self._next_t:
+        i = min(range(len(self._due)), key=self._due.__getitem__)
+        if sim.time + 1e-9 < self._due[i]:
             return
-        self._next_t = sim.time + self.period_s
-        for i, pub in enumerate(self._pubs):
-            pub.put(encode_frame(self.rig.frame(sim.data, i, sim.time)))
-            self.frames += 1
+        self._due[i] = max(self._due[i] + self.period_s, sim.time)
+        self._pubs[i].put(encode_frame(self.rig.frame(sim.data, i, sim.time)))
+        self.frames += 1
 
     def close(self) -> None:
-        self.rig.close()
-        self.session.close()
+        try:
+            self.rig.close()
+        finally:
+            self.session.close()

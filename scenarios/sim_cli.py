@@ -125,13 +125,16 @@ def run(
         try:
             camera = CameraPublisher(sim, camera_listen, camera_hz)
         except Exception as exc:  # zenoh.ZError (port taken, bad address) or ValueError
+            if tracer is not None:
+                tracer.close(sim)
             if swarm is not None:
                 swarm.close()
             _remove(run_keys)
             typer.echo(f"swarm-sim: camera link on {camera_listen}: {exc}", err=True)
             raise typer.Exit(code=2) from exc
         typer.echo(f"camera: {sim.n} forward cameras at {camera_hz:g} Hz, frames on tcp/{camera_listen}")
-    status_every = round(1.0 / MAVLINK_SERVICE_S) if swarm is not None else 1
+    fine_ticks = swarm is not None or camera is not None  # the camera renders one UAV per tick (camera_link)
+    status_every = round(1.0 / MAVLINK_SERVICE_S) if fine_ticks else 1
     ticks = 0
 
     def on_tick(s: SwarmSim) -> None:
@@ -163,17 +166,19 @@ def run(
     signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
         stats = sim.run(duration, realtime=realtime, on_tick=on_tick,
-                        tick_s=MAVLINK_SERVICE_S if swarm is not None else 1.0)
+                        tick_s=MAVLINK_SERVICE_S if fine_ticks else 1.0)
     except KeyboardInterrupt:  # Ctrl-C / SIGINT / SIGTERM: stop cleanly and still report
         typer.echo(f"interrupted at t={sim.time:.1f} s; collisions {int(sim.collisions.sum())}")
     finally:
         if tracer is not None:
             tracer.close(sim)
-        if swarm is not None:
-            swarm.close()
-        if camera is not None:
-            camera.close()
-        _remove(run_keys)
+        try:
+            if swarm is not None:
+                swarm.close()
+        finally:
+            if camera is not None:
+                camera.close()
+            _remove(run_keys)
     if stats is not None:
         typer.echo(f"ran {stats.sim_seconds:.1f} simulated s in {stats.wall_seconds:.1f} wall s "
                    f"({stats.speedup:.1f}x real time); collisions {int(sim.collisions.sum())}")

@@ -25,7 +25,15 @@ from scenarios.camera import (
     centre_class,
     rendering_unavailable,
 )
-from scenarios.camera_link import CameraFrameError, camera_key, decode_frame, encode_frame, link_config
+from scenarios.camera_link import (
+    HEADER_BYTES,
+    MAX_UAVS,
+    CameraFrameError,
+    camera_key,
+    decode_frame,
+    encode_frame,
+    link_config,
+)
 from scenarios.demo import script
 from scenarios.frames import ned_to_mj
 from scenarios.mission_state import ObstacleKind as HitKind
@@ -36,6 +44,7 @@ from uav_node import commands as c
 
 NO_GL = rendering_unavailable()
 needs_gl = pytest.mark.skipif(NO_GL is not None, reason=NO_GL or "")
+CAMERA_TEST_ALTITUDE_M = 5.0  # UAV 0 hovers this high in the render tests (below urban-4's mast M1, 28 m)
 AHEAD_M = 4.0  # the obstacle's centre ahead of the camera in the render tests (urban-4's mast M1 is 6.5 m ahead)
 
 
@@ -50,6 +59,14 @@ def _put_obstacle_ahead(sim: SwarmSim, k: int, uav: int, ahead_m: float) -> None
     mujoco.mj_forward(sim.model, sim.data)
 
 
+def _lift(sim: SwarmSim, uav: int, altitude_m: float = CAMERA_TEST_ALTITUDE_M) -> None:
+    """Put UAV `uav` `altitude_m` above its pad (on the pad the camera is 4 cm up and the ground's edge, right on
+    the horizon, crosses the image centre)."""
+    adr = sim.world.qpos_adr[uav]
+    sim.data.qpos[adr + 2] += altitude_m
+    mujoco.mj_forward(sim.model, sim.data)
+
+
 def _kinds(sim: SwarmSim) -> dict[ObstacleKind, int]:
     return {o.kind: k for k, o in reversed(list(enumerate(sim.scenario.dynamic_obstacles)))}
 
@@ -61,7 +78,7 @@ def test_the_forward_camera_sees_and_labels_what_is_in_front_of_the_uav():
     try:
         kinds = _kinds(sim)
         car, aircraft = kinds[ObstacleKind.GROUND_VEHICLE], kinds[ObstacleKind.CROSSING_AIRCRAFT]
-        mujoco.mj_forward(sim.model, sim.data)
+        _lift(sim, 0)
         before = rig.frame(sim.data, 0, sim.time)
         assert before.rgb.shape == (CAMERA_HEIGHT, CAMERA_WIDTH, 3) and before.seg.shape == (CAMERA_HEIGHT,
                                                                                              CAMERA_WIDTH)
@@ -74,9 +91,22 @@ def test_the_forward_camera_sees_and_labels_what_is_in_front_of_the_uav():
         r, g, b = seen.rgb[h // 2, w // 2].astype(int)
         assert r > g and r > b  # the car is red (scenarios.mjcf), so the RGB image shows it where the labels do
 
+        assert AHEAD_M - 2.5 < seen.centre_depth_m < AHEAD_M  # the car's near side, along the optical axis
+
         _put_obstacle_ahead(sim, car, 0, 500.0)  # gone
         _put_obstacle_ahead(sim, aircraft, 0, AHEAD_M)
         assert centre_class(rig.frame(sim.data, 0, sim.time).seg) is SegClass.AIRCRAFT
+
+        _put_obstacle_ahead(sim, aircraft, 0, 500.0)
+        cam = sim.data.cam_xpos[sim.model.camera(camera_name(0)).id]
+        yaw = math.radians(sim.scenario.swarm.home_yaw_deg)
+        adr = sim.world.qpos_adr[1]  # another UAV of the swarm hovering 3 m in front of UAV 0's camera
+        sim.data.qpos[adr:adr + 3] = cam + ned_to_mj((3.0 * math.cos(yaw), 3.0 * math.sin(yaw), 0.0)) - [0, 0, 0.045]
+        mujoco.mj_forward(sim.model, sim.data)
+        other = rig.frame(sim.data, 0, sim.time)
+        h, w = other.seg.shape  # drawn (a thin airframe: a few pixels high), on the optical axis
+        assert (other.seg[h // 2 - 4:h // 2 + 4, w // 2 - 5:w // 2 + 5] == SegClass.UAV).sum() >= 4
+        assert 2.5 < other.centre_depth_m < 3.0
     finally:
         rig.close()
 
@@ -92,27 +122,68 @@ def _frame(uav: int = 1, t: float = 3.5, w: int = 6, h: int = 4) -> CameraFrame:
                        rng.integers(0, len(SegClass), (h, w), dtype=np.uint8))
 
 
+def _header(f: CameraFrame, **fields) -> bytes:
+    """f's encoding with header fields replaced (magic, version, reserved, uav, width, height, t_sim, depth)."""
+    import struct
+
+    names = ("magic", "version", "reserved", "uav", "width", "height", "t_sim", "depth")
+    wire = encode_frame(f)
+    values = dict(zip(names, struct.unpack_from("<4sBBHHHdd", wire), strict=True))
+    values.update(fields)
+    return struct.pack("<4sBBHHHdd", *(values[n] for n in names)) + wire[HEADER_BYTES:]
+
+
 def test_frames_round_trip_and_malformed_ones_are_refused():
     f = _frame()
     got = decode_frame(encode_frame(f), 1)
-    assert got.uav == 1 and got.t_sim == f.t_sim
+    assert got.uav == 1 and got.t_sim == f.t_sim and got.centre_depth_m == f.centre_depth_m
     assert np.array_equal(got.rgb, f.rgb) and np.array_equal(got.seg, f.seg)
     wire = encode_frame(f)
-    bad = {
-        "short": wire[:10],
-        "magic": b"XXXX" + wire[4:],
-        "truncated": wire[:-1],
-        "padded": wire + b"\0",
-        "labels": wire[:-1] + bytes([200]),
-        "huge": wire[:8] + (60000).to_bytes(2, "little") + (60000).to_bytes(2, "little") + wire[12:],
-        "time": encode_frame(replace(f, t_sim=float("nan"))),
-    }
-    for name, payload in bad.items():
-        with pytest.raises(CameraFrameError):
+    bad = [
+        (wire[:10], "shorter than the header"),
+        (_header(f, magic=b"XXXX"), "not a camera frame"),
+        (_header(f, version=2), "not a camera frame"),
+        (_header(f, reserved=1), "not a camera frame"),
+        (_header(f, uav=2), "uav-2 on uav-1"),
+        (_header(f, width=0), "outside 1"),
+        (_header(f, width=60000, height=60000), "outside 1"),
+        (wire[:-1], "needs"),
+        (wire + b"\0", "needs"),
+        (wire[:-1] + bytes([200]), "labels outside"),
+        (_header(f, t_sim=float("nan")), "finite simulated time"),
+        (_header(f, t_sim=float("inf")), "finite simulated time"),
+        (_header(f, t_sim=-1.0), "finite simulated time"),
+        (_header(f, depth=-1.0), "centre depth"),
+        (_header(f, depth=float("nan")), "centre depth"),
+    ]
+    for payload, message in bad:
+        with pytest.raises(CameraFrameError, match=message):
             decode_frame(payload, 1)
-        assert name
-    with pytest.raises(CameraFrameError, match="uav-1 on uav-2"):
-        decode_frame(wire, 2)
+    many = replace(f, uav=MAX_UAVS)
+    with pytest.raises(CameraFrameError, match=f"uav-{MAX_UAVS}"):
+        decode_frame(encode_frame(many), MAX_UAVS)
+    assert decode_frame(_header(f, depth=float("inf")), 1).centre_depth_m == float("inf")  # nothing on the axis
+
+
+def test_the_camera_labels_the_hit_only_when_it_sees_one_mover_where_the_rangefinder_measured():
+    from scenarios.mission_state import ObstacleKind as Kind
+    from uav_node.camera_feed import CAMERA_AHEAD_OF_RANGEFINDER_M, DEPTH_MATCH_M, label_front_hit
+    from uav_node.captioner import RangeHit
+
+    seg = np.full((8, 10), int(SegClass.BUILDING), dtype=np.uint8)
+    seg[2:6, 3:7] = SegClass.GROUND_VEHICLE
+    car = CameraFrame(0, 1.0, np.zeros((8, 10, 3), np.uint8), seg, 5.0)
+    at = 5.0 + CAMERA_AHEAD_OF_RANGEFINDER_M
+    assert label_front_hit({"front": RangeHit(at)}, car)["front"].kind is Kind.GROUND_VEHICLE
+    assert label_front_hit({"front": RangeHit(at + DEPTH_MATCH_M + 0.1)}, car)["front"].kind is None  # not it
+    assert label_front_hit({"front": RangeHit(at)}, None)["front"].kind is None
+    building = {"front": RangeHit(at, Kind.BUILDING, 20.0)}
+    assert label_front_hit(building, car) == building  # the map's word stands
+    edge = seg.copy()
+    edge[4, 3:5] = SegClass.AIRCRAFT  # the centre pixel shows another object than the patch round it
+    edge[4, 5] = SegClass.AIRCRAFT
+    assert centre_class(edge) is SegClass.NONE
+    assert label_front_hit({"front": RangeHit(at)}, replace(car, seg=edge))["front"].kind is None
 
 
 def _free_tcp_address() -> str:
@@ -175,6 +246,9 @@ def test_a_feed_refuses_and_counts_malformed_frames_and_other_uavs_frames_and_ke
         kept = feed.latest()
         assert kept is not None and kept.t_sim == good.t_sim and np.array_equal(kept.seg, good.seg)
         assert feed.latest(now_t=2.0 + 5.0) is None  # too old against the vehicle's clock
+        restarted = _frame(uav=1, t=0.0)  # a restarted simulator's clock starts again: its frames are taken
+        assert _wait(lambda: (pub.put(encode_frame(restarted)), feed.latest() is not None
+                              and feed.latest().t_sim == 0.0)[1], 10.0)
     finally:
         feed.close()
         publisher.close()
@@ -187,11 +261,12 @@ def test_the_node_takes_the_kind_of_an_unknown_hit_ahead_from_its_camera(tmp_pat
     import zenoh
 
     from tests.test_uav_node import ALT, WAYPOINT, _node_on_bench, short_scenario
-    from uav_node.camera_feed import CameraFeed
+    from uav_node.camera_feed import CAMERA_AHEAD_OF_RANGEFINDER_M, CameraFeed
 
     sim = SwarmSim("urban-4", cameras=True)
     rig = CameraRig(sim.world)
     try:
+        _lift(sim, 0)
         _put_obstacle_ahead(sim, _kinds(sim)[ObstacleKind.GROUND_VEHICLE], 0, AHEAD_M)
         view = rig.frame(sim.data, 0, 4.0)
     finally:
@@ -206,7 +281,9 @@ def test_the_node_takes_the_kind_of_an_unknown_hit_ahead_from_its_camera(tmp_pat
     node.mission.command_completed(c.parse("Form a line formation with 5 m spacing, heading 0 degrees"))
     yaw = math.atan2(WAYPOINT[1] - start[1], WAYPOINT[0] - start[0])
     node.client.fly((*start, -ALT), 4000)
-    node.client.tel = replace(node.client.tel, attitude=(0.0, 0.0, yaw), distances=MappingProxyType({0: 6.0}))
+    measured = view.centre_depth_m + CAMERA_AHEAD_OF_RANGEFINDER_M  # the rangefinder sees the same car
+    node.client.tel = replace(node.client.tel, attitude=(0.0, 0.0, yaw),
+                              distances=MappingProxyType({0: measured}))
     v = node.snapshot()
     node.mission.update(v, {})  # en route to the waypoint: the hit is on the path ahead
 
@@ -228,7 +305,7 @@ def test_the_node_takes_the_kind_of_an_unknown_hit_ahead_from_its_camera(tmp_pat
     finally:
         node.camera.close()
         publisher.close()
-    assert rec["camera"] == {"t_sim": 4.0, "centre": "ground_vehicle"}
+    assert rec["camera"] == {"t_sim": 4.0, "centre": "ground_vehicle", "centre_depth_m": round(view.centre_depth_m, 2)}
     assert obs.obstacles["front"].kind is HitKind.GROUND_VEHICLE
     seen, unseen = node.captioner.caption(obs), node.captioner.caption(plain)
     assert "vehicle" in seen and "vehicle" not in unseen, (seen, unseen)

@@ -6,6 +6,12 @@ the rest. The captioner's map can name a building the forward rangefinder hits, 
 camera an unidentified hit is taken for a crossing aircraft (uav_node.captioner). With a fresh frame, the
 segmentation at the image centre (the ray is the optical axis) says whether it is a ground vehicle or an
 aircraft, and the caption and the guard's obstacle estimate use that kind.
+
+A ground vehicle's detour is narrower than a crossing aircraft's, so a wrong label lowers the guard's margin.
+The camera is therefore believed only when it sees the same thing as the rangefinder: the centre pixel and most
+of the patch round it show one mover class, the centre's depth matches the measured range (DEPTH_MATCH_M), and
+the frame is at most about one frame period old (CAMERA_MAX_AGE_S).  The link itself is not authenticated (see
+scenarios.camera_link): whoever controls the simulator's endpoint controls these labels.
 """
 
 from __future__ import annotations
@@ -19,11 +25,14 @@ from collections.abc import Mapping
 from scenarios.camera import CameraFrame, SegClass, centre_class
 from scenarios.camera_link import CameraFrameError, camera_key, decode_frame, link_config
 from scenarios.mission_state import ObstacleKind
+from scenarios.mjcf import CAMERA_POS_FLU, RANGEFINDER_ORIGIN_FLU
 from uav_node.captioner import AHEAD_RAY
 
 log = logging.getLogger(__name__)
 
-CAMERA_MAX_AGE_S = 1.0  # two frames at the default 2 Hz (wall and vehicle seconds): an older view is not "now"
+CAMERA_MAX_AGE_S = 0.75  # one frame period at the default 2 Hz plus delivery (wall and vehicle seconds)
+CAMERA_AHEAD_OF_RANGEFINDER_M = CAMERA_POS_FLU[0] - RANGEFINDER_ORIGIN_FLU[0]  # 0.30 m: depth = range - this
+DEPTH_MATCH_M = 3.0  # the range and the centre depth of one object: a mover at 4 m/s moves this much in 0.75 s
 # The segmentation classes that name a mover's kind (the map already names buildings, and the node filters its
 # own swarm's UAVs out of the hits).
 KIND_OF_CLASS = {SegClass.GROUND_VEHICLE: ObstacleKind.GROUND_VEHICLE,
@@ -44,7 +53,11 @@ class CameraFeed:
         self.rejected = 0
         self.last_error: str | None = None
         self.session = zenoh.open(link_config(connect=address))
-        self._sub = self.session.declare_subscriber(camera_key(uav_id), self._on_sample)
+        try:
+            self._sub = self.session.declare_subscriber(camera_key(uav_id), self._on_sample)
+        except Exception:
+            self.session.close()
+            raise
 
     def _on_sample(self, sample) -> None:
         try:
@@ -57,10 +70,9 @@ class CameraFeed:
             if first:
                 log.warning("uav-%d camera: frame refused: %s", self.uav_id, exc)
             return
-        with self._lock:
+        with self._lock:  # zenoh delivers one publisher's frames in order; a restarted simulator starts at t = 0
             self.received += 1
-            if self._latest is None or frame.t_sim >= self._latest.t_sim:
-                self._latest, self._latest_at = frame, time.monotonic()
+            self._latest, self._latest_at = frame, time.monotonic()
 
     def latest(self, now_t: float | None = None, max_age_s: float = CAMERA_MAX_AGE_S) -> CameraFrame | None:
         """The newest frame if it arrived at most `max_age_s` ago and, given `now_t` (the vehicle's clock in
@@ -81,12 +93,14 @@ class CameraFeed:
 
 
 def label_front_hit(hits: Mapping[str, object], frame: CameraFrame | None) -> dict:
-    """The hits with the forward one's kind taken from the camera when the map and tracker left it unknown."""
+    """The hits with the forward one's kind taken from the camera when the map and tracker left it unknown and
+    the camera sees one mover where the rangefinder measured (see the module docstring)."""
     out = dict(hits)
     front = out.get(AHEAD_RAY)
     if frame is None or front is None or front.kind is not None:
         return out
     kind = KIND_OF_CLASS.get(centre_class(frame.seg))
-    if kind is not None:
+    if kind is not None and abs(frame.centre_depth_m + CAMERA_AHEAD_OF_RANGEFINDER_M - front.distance_m) <= \
+            DEPTH_MATCH_M:
         out[AHEAD_RAY] = dataclasses.replace(front, kind=kind)
     return out

@@ -51,7 +51,7 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from command_model import DEFAULT_MODEL_DIR
 from uav_node import geometry as geo
@@ -184,6 +184,15 @@ class NodeConfig(_Cfg):
     # The simulator's camera link (swarm-sim --camera-listen), host:port: the forward camera's segmentation names
     # what the forward rangefinder hit when the map cannot (uav_node.camera_feed); null: no camera.
     camera_address: str | None = None
+
+    @field_validator("camera_address")
+    @classmethod
+    def _camera_host_port(cls, value: str | None) -> str | None:
+        if value is not None:
+            from protocol.zenoh_config import NodeSettings
+
+            NodeSettings(insecure=True, name="camera link").endpoint(value)  # ValueError: expected host:port
+        return value
 
     @model_validator(mode="after")
     def _check(self) -> NodeConfig:
@@ -854,8 +863,16 @@ class UavNode:
             # Judge and fly from where the vehicle and the others are now, not where they were at the caption: a
             # secure command takes tens of seconds, and a plan laid from the old position sent a UAV back along
             # an unchecked path (urban-4, secure demo: from its inspection point into the mast M1).
-            v, peers, obs = self._fresh_state(v, peers, obs)
-            rec["judged_at"] = {"t_vehicle": _r(v.t, 3), "position": [_r(x, 2) for x in v.position]}
+            judged: dict[str, Any] = {}
+            v, peers, fresh_obs, obs_error = self._fresh_state(v, peers, judged)
+            rec["judged_at"] = {"t_vehicle": _r(v.t, 3), "position": [_r(x, 2) for x in v.position], **judged}
+            if fresh_obs is None:  # not judged from the caption's stale view either: hold, as at the caption
+                rec.update(decision="observation_error", error=f"when the command arrived: {obs_error}"[:500],
+                           mavlink=self.executor.hold(v.airborne, self.cycle))
+                timings["cycle"] = (time.perf_counter() - t_cycle) * 1e3
+                rec["timings_ms"] = {k: _r(x) for k, x in timings.items()}
+                return rec
+            obs = fresh_obs
             verdict = self.guard.check(parse_error if cmd is None else cmd, self._guard_context(v, peers, obs))
             timings["guard"] = (time.perf_counter() - t) * 1e3
             t = time.perf_counter()
@@ -884,7 +901,7 @@ class UavNode:
 
     def _observation(self, v, peers, rec: dict | None = None):
         """The mission's observation, the forward hit labelled by the camera when one is configured and fresh
-        (recorded in `rec` as the frame's time and the class at its centre)."""
+        (recorded in `rec` as the frame's time, the class at its centre and its centre depth)."""
         obs = self.mission.observation(v, peers, link_pct=self.link.pct)
         if self.camera is None:
             return obs
@@ -893,26 +910,29 @@ class UavNode:
 
         frame = self.camera.latest(v.t if self.config.mission.clock == "vehicle" else None)
         if rec is not None:
-            rec["camera"] = None if frame is None else {"t_sim": _r(frame.t_sim, 2),
-                                                        "centre": centre_class(frame.seg).name.lower()}
+            rec["camera"] = None if frame is None else {
+                "t_sim": _r(frame.t_sim, 2), "centre": centre_class(frame.seg).name.lower(),
+                "centre_depth_m": _r(frame.centre_depth_m, 2) if math.isfinite(frame.centre_depth_m) else None}
         return dataclasses.replace(obs, obstacles=label_front_hit(obs.obstacles, frame))
 
-    def _fresh_state(self, v, peers, obs):
-        """This vehicle's telemetry, the others' beacons and the observation built from them (rangefinder hits,
-        the obstacle ahead) as of now; the cycle's own where none is newer or the new one cannot be built.
+    def _fresh_state(self, v, peers, judged: dict):
+        """This vehicle's telemetry (the cycle's own if none is newer), the others' beacons and the observation
+        built from them (rangefinder hits, the obstacle ahead, the camera's label, recorded in `judged`) as of now;
+        the observation is None, with the error, when it cannot be built.
 
         They go together: an obstacle estimate is the vehicle's position plus the hit's range, so a stale range
         from a fresh position would put the obstacle as far beyond where it is as the vehicle flew meanwhile."""
+        from pydantic import ValidationError as PydanticError
+
         from uav_node.captioner import ObservationError
 
         now = self.snapshot()
         now = v if now is None else now
         fresh_peers = self.swarm.peer_states() if self.swarm is not None else peers
         try:
-            fresh_obs = self._observation(now, fresh_peers)
-        except (ObservationError, ValueError):
-            return v, peers, obs
-        return now, fresh_peers, fresh_obs
+            return now, fresh_peers, self._observation(now, fresh_peers, judged), None
+        except (ObservationError, PydanticError, ValueError) as exc:
+            return now, fresh_peers, None, str(exc)
 
     def _failsafe_return(self, v, peers, obs, rec: dict, why: str) -> None:
         """A command refused below the return reserve, or a landing refused over a road: the vehicle goes home on
