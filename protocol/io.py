@@ -213,6 +213,11 @@ def receive_client_bits(
             raise ShareError("client input carries a malformed or misaddressed component")
         return plane_to_bits(packed, count).reshape(shape)
 
+    if party.index == RELAYED_BY and (msg.component is None or msg.component[0] != RELAYED_COMPONENT):
+        # Party 1 relays what it got in full as component 2: anything else would leave parties 1 and 2 holding
+        # different component-2 shares (or, with no full component, fail the relay for the whole batch).
+        raise ShareError(f"a boolean client input must carry component {RELAYED_COMPONENT} in full for party "
+                         f"{RELAYED_BY} to relay")
     comps = _client_components(msg, own_upload_components(party.index, "bits"),
                                lambda comp, seed: _expand_bits(seed, nonce_id, input_id, comp, shape), unpack)
     # The relay round (every party takes part, so rounds stay in lock-step): party 1 -> party 2, component 2.

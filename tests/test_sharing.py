@@ -375,3 +375,24 @@ def test_boolean_client_share_rejects_non_bits_and_mismatched_kinds():
         return "ok"
 
     assert run(prog) == ["ok"] * 3
+
+
+def test_party_1_refuses_a_boolean_upload_without_component_2_in_full():
+    """Party 1 relays the full component it got as component 2: a client sending component 1 in full (and a seed
+    for 2), or no full component at all, would leave parties 1 and 2 with different component-2 shares or fail
+    the relay of the whole batch."""
+    from protocol.boolean import bits_to_plane
+    from protocol.prg import fresh_key
+
+    shape = (8,)
+    packed = bits_to_plane(torch.ones(8, dtype=torch.uint8))
+    wrong = [io.ClientInput(0, shape, 0, {2: fresh_key()}, (1, packed), "bits"),
+             io.ClientInput(0, shape, 0, {1: fresh_key(), 2: fresh_key()}, None, "bits")]
+
+    def prog(party):
+        if party.index == io.RELAYED_BY:  # it refuses before the relay round, so the others are not involved
+            for msg in wrong:
+                with pytest.raises(ShareError, match="component 2 in full"):
+                    io.receive_client_bits(party, msg, shape, 0)
+
+    run(prog)
