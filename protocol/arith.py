@@ -289,15 +289,19 @@ def ring_matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
             or rows * k * b.shape[-1] < LIMB_MATMUL_MIN_MACS:
         return a @ b
     n = b.shape[-1]
+    al = _limbs(a)
     if b.dim() == 2 and k * n > LIMB_CHUNK_ELEMENTS:  # a large weight: its limb copies a slice at a time
         step = max(1, LIMB_CHUNK_ELEMENTS // k)
-        return torch.cat([_limb_matmul(a, b[:, j:j + step]) for j in range(0, n, step)], dim=-1)
-    return _limb_matmul(a, b)
+        out = torch.empty((*a.shape[:-1], n), dtype=RING_DTYPE)
+        for j in range(0, n, step):
+            out[..., j:j + step] = _limb_matmul(al, b[:, j:j + step])
+        return out
+    return _limb_matmul(al, b)
 
 
-def _limb_matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    k = a.shape[-1]
-    al = _limbs(a)
+def _limb_matmul(al: list[torch.Tensor], b: torch.Tensor) -> torch.Tensor:
+    """The limb products of `ring_matmul` for a's limbs `al` and b."""
+    k = al[0].shape[-1]
     b_rev = torch.cat(_limbs(b)[::-1], dim=-2)  # [B_3; B_2; B_1; B_0]
     out: torch.Tensor | None = None
     for shift in range(_N_LIMBS):
