@@ -30,6 +30,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import math
 import os
 import re
 import secrets
@@ -596,12 +597,14 @@ def read_manifest(share_dir: str | os.PathLike) -> Manifest:
     return manifest
 
 
-def check_party_file(share_dir: str | os.PathLike, manifest: Manifest, party: int) -> bytes:
+def check_party_file(share_dir: str | os.PathLike, manifest: Manifest, party: int) -> bytearray:
     """Read party `party`'s file and check its size and SHA-256 against the manifest; returns its bytes."""
     entry = manifest.parties[party]
     path = Path(share_dir) / entry.file
     try:
-        data = path.read_bytes()
+        with path.open("rb") as f:  # a writable buffer: the tensors are views into it (_tensors_in)
+            data = bytearray(os.fstat(f.fileno()).st_size)
+            f.readinto(data)
     except FileNotFoundError:
         raise WeightError(f"party file {path} is missing") from None
     except OSError as exc:
@@ -615,6 +618,44 @@ def check_party_file(share_dir: str | os.PathLike, manifest: Manifest, party: in
     return data
 
 
+def _tensors_in(data: bytearray) -> tuple[dict[str, torch.Tensor], dict]:
+    """The int64 tensors of a safetensors file's bytes, as views into `data` (no copy), and its metadata.
+
+    safetensors' own `load` copies every tensor out of the buffer, which for GPT-2 base's 2 GB share file held
+    4 GB at once; views keep it at the file's size.  The layout is checked as safetensors defines it: an 8-byte
+    little-endian header length, a JSON header of {name: {dtype, shape, data_offsets}}, then the tensors' bytes,
+    which must tile the data region exactly (no gaps, no overlaps, nothing after).
+    """
+    (header_len,) = struct.unpack_from("<Q", data, 0)
+    if not 2 <= header_len <= len(data) - 8:
+        raise ValueError(f"header length {header_len} does not fit the {len(data)}-byte file")
+    header = json.loads(bytes(data[8 : 8 + header_len]))
+    if not isinstance(header, dict):
+        raise ValueError("the header is not a JSON object")
+    base, size = 8 + header_len, len(data) - 8 - header_len
+    meta = header.pop("__metadata__", None) or {}
+    spans, tensors = [], {}
+    for name, info in header.items():
+        start, end = (int(x) for x in info["data_offsets"])
+        shape = [int(d) for d in info["shape"]]
+        count = math.prod(shape)
+        if info["dtype"] != "I64" or min(shape, default=0) < 0 or not 0 <= start <= end <= size \
+                or end - start != 8 * count or (base + start) % 8:
+            raise ValueError(f"tensor {name} is {info['dtype']} {tuple(shape)} at bytes {start}..{end}, not an "
+                             f"aligned int64 tensor inside the data region")
+        spans.append((start, end))
+        tensors[name] = torch.frombuffer(data, dtype=RING_DTYPE, offset=base + start, count=count).view(shape) \
+            if count else torch.empty(shape, dtype=RING_DTYPE)
+    at = 0
+    for start, end in sorted(spans):
+        if start != at:
+            raise ValueError("the tensors do not tile the data region (a gap or an overlap)")
+        at = end
+    if at != size:
+        raise ValueError("bytes after the last tensor")
+    return tensors, meta
+
+
 def load_party_shares(share_dir: str | os.PathLike, party: int,
                       expected_model_hash: str | None = None) -> tuple[Manifest, PartyShares]:
     """Party `party`'s two components of every weight, after checking the manifest and the file.
@@ -623,8 +664,6 @@ def load_party_shares(share_dir: str | os.PathLike, party: int,
     precision than this engine's, another model than `expected_model_hash`, and
     a party file whose hash, tensor names, shapes or dtypes do not match.
     """
-    from safetensors import SafetensorError
-    from safetensors.torch import load
 
     if party not in range(NUM_PARTIES):
         raise WeightError(f"party must be 0, 1 or 2, got {party!r}")
@@ -638,12 +677,9 @@ def load_party_shares(share_dir: str | os.PathLike, party: int,
     data = check_party_file(share_dir, manifest, party)
     path = Path(share_dir) / manifest.parties[party].file
     try:
-        tensors = load(data)
-        (header_len,) = struct.unpack_from("<Q", data, 0)
-        meta = json.loads(data[8 : 8 + header_len]).get("__metadata__") or {}
-    except (SafetensorError, struct.error, ValueError) as exc:
+        tensors, meta = _tensors_in(data)
+    except (struct.error, ValueError, TypeError, KeyError) as exc:
         raise WeightError(f"party file {path} is not a valid safetensors file: {exc}") from None
-    del data
     if meta.get("sharing_id") != manifest.sharing_id or meta.get("party") != str(party):
         raise WeightError(f"party file {path} belongs to another sharing or party than {MANIFEST_FILE}")
     comps = party_components(party)

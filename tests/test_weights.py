@@ -18,6 +18,7 @@ import os
 import random
 import re
 import stat
+import struct
 from pathlib import Path
 
 import pytest
@@ -290,7 +291,7 @@ def test_share_directory_mismatches_are_refused(shared, tmp_path):
     d = fresh("dtype")
     rewrite_party_file(d, 1, lambda t: t.update({"transformer.wpe.weight::c1": t["transformer.wpe.weight::c1"]
                                                  .to(torch.int32)}))
-    with pytest.raises(W.WeightError, match="wpe.weight::c1 is torch.int32"):
+    with pytest.raises(W.WeightError, match="wpe.weight::c1 is I32"):
         W.load_party_shares(d, 1)
 
     d = fresh("truncated")
@@ -474,3 +475,39 @@ def test_cli_model_share_and_info(models, tmp_path):
         help_text = runner.invoke(app, args).output
         assert "--out" in help_text or "--verify" in help_text
 
+
+
+def _safetensors_bytes(header: dict, body: bytes) -> bytearray:
+    raw = json.dumps(header).encode()
+    raw += b" " * (-len(raw) % 8)  # safetensors pads the header so the data is 8-byte aligned
+    return bytearray(struct.pack("<Q", len(raw)) + raw + body)
+
+
+def test_share_file_tensors_are_views_of_the_file_and_its_layout_is_checked():
+    from safetensors.torch import save
+
+    a, b = torch.arange(6, dtype=torch.int64).reshape(2, 3), torch.tensor([-1, 2**62], dtype=torch.int64)
+    data = bytearray(save({"a": a, "b": b}, metadata={"party": "1"}))
+    tensors, meta = W._tensors_in(data)
+    assert meta == {"party": "1"} and torch.equal(tensors["a"], a) and torch.equal(tensors["b"], b)
+    data[-16:-8] = (7).to_bytes(8, "little")  # a view, not a copy: b's first element lives in the file's bytes
+    assert int(tensors["b"][0]) == 7
+
+    body = bytes(range(8)) * 4  # 32 bytes: room for four int64
+    good = {"x": {"dtype": "I64", "shape": [2], "data_offsets": [0, 16]},
+            "y": {"dtype": "I64", "shape": [2], "data_offsets": [16, 32]}}
+    assert set(W._tensors_in(_safetensors_bytes(good, body))[0]) == {"x", "y"}
+    bad = {
+        "overlap": ({**good, "y": {**good["y"], "data_offsets": [8, 24]}}, body[:24], "tile"),
+        "gap": ({"x": good["x"], "y": {**good["y"], "data_offsets": [24, 40]}}, body + bytes(8), "tile"),
+        "trailing": (good, body + bytes(8), "after the last tensor"),
+        "beyond": ({**good, "y": {**good["y"], "data_offsets": [16, 40]}}, body, "not an aligned int64"),
+        "size": ({**good, "y": {**good["y"], "shape": [3]}}, body, "not an aligned int64"),
+        "dtype": ({**good, "y": {**good["y"], "dtype": "F64"}}, body, "is F64"),
+        "misaligned": ({"x": {"dtype": "I64", "shape": [1], "data_offsets": [4, 12]}}, bytes(12), "aligned"),
+    }
+    for header, payload, message in bad.values():
+        with pytest.raises(ValueError, match=message):
+            W._tensors_in(_safetensors_bytes(header, payload))
+    with pytest.raises(ValueError, match="header length"):
+        W._tensors_in(bytearray(struct.pack("<Q", 10**9) + b"{}"))
