@@ -38,7 +38,7 @@ from scenarios.demo import script
 from scenarios.frames import ned_to_mj
 from scenarios.mission_state import ObstacleKind as HitKind
 from scenarios.mjcf import camera_name
-from scenarios.scenario import ObstacleKind, parse_scenario
+from scenarios.scenario import ObstacleKind
 from scenarios.swarm_sim import SwarmSim
 from uav_node import commands as c
 
@@ -260,7 +260,7 @@ def test_the_node_takes_the_kind_of_an_unknown_hit_ahead_from_its_camera(tmp_pat
     shows a car there, so the caption says ground vehicle and the expert asks for the car's 5 m."""
     import zenoh
 
-    from tests.test_uav_node import ALT, WAYPOINT, _node_on_bench, short_scenario
+    from tests.test_uav_node import ALT, EN_ROUTE_START, WAYPOINT, _node_en_route
     from uav_node.camera_feed import CAMERA_AHEAD_OF_RANGEFINDER_M, CameraFeed
 
     sim = SwarmSim("urban-4", cameras=True)
@@ -273,12 +273,8 @@ def test_the_node_takes_the_kind_of_an_unknown_hit_ahead_from_its_camera(tmp_pat
         rig.close()
     assert centre_class(view.seg) is SegClass.GROUND_VEHICLE
 
-    sc = parse_scenario(short_scenario())
-    start = np.array([5.0, 38.0])
-    node = _node_on_bench(tmp_path, sc, "urban-2", (*start, 0.0))
-    node.client.fly((*start, -ALT), 3000)
-    node.mission.command_completed(c.TakeOff(altitude_m=ALT))
-    node.mission.command_completed(c.parse("Form a line formation with 5 m spacing, heading 0 degrees"))
+    start = np.array(EN_ROUTE_START)
+    node = _node_en_route(tmp_path)
     yaw = math.atan2(WAYPOINT[1] - start[1], WAYPOINT[0] - start[0])
     node.client.fly((*start, -ALT), 4000)
     measured = view.centre_depth_m + CAMERA_AHEAD_OF_RANGEFINDER_M  # the rangefinder sees the same car

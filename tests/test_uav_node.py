@@ -360,6 +360,19 @@ def _node_on_bench(tmp_path, sc, scenario_name: str, at: tuple[float, float, flo
     return node
 
 
+EN_ROUTE_START = (5.0, 38.0)  # short_scenario's first pad: the leg to WAYPOINT runs about east-north-east
+
+
+def _node_en_route(tmp_path):
+    """A bench node on short_scenario, airborne at EN_ROUTE_START with take-off and formation done: in transit to
+    WAYPOINT, so a forward rangefinder hit lies on its path."""
+    node = _node_on_bench(tmp_path, parse_scenario(short_scenario()), "urban-2", (*EN_ROUTE_START, 0.0))
+    node.client.fly((*EN_ROUTE_START, -ALT), 3000)
+    node.mission.command_completed(c.TakeOff(altitude_m=ALT))
+    node.mission.command_completed(c.parse("Form a line formation with 5 m spacing, heading 0 degrees"))
+    return node
+
+
 class _Script:
     name = "script"
 
@@ -772,12 +785,8 @@ def test_a_detour_is_planned_round_the_obstacle_where_the_rangefinder_sees_it_wh
 
     from scenarios.scenario import DEFAULT_OBSTACLE_SIZE_M, ObstacleKind
 
-    sc = parse_scenario(short_scenario())
-    start = np.array([5.0, 38.0])
-    node = _node_on_bench(tmp_path, sc, "urban-2", (*start, 0.0))
-    node.client.fly((*start, -ALT), 3000)
-    node.mission.command_completed(c.TakeOff(altitude_m=ALT))
-    node.mission.command_completed(c.parse("Form a line formation with 5 m spacing, heading 0 degrees"))
+    start = np.array(EN_ROUTE_START)
+    node = _node_en_route(tmp_path)
     track = np.asarray(WAYPOINT[:2]) - start
     track /= np.linalg.norm(track)
     lateral = np.array([-track[1], track[0]])
