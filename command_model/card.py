@@ -109,6 +109,9 @@ def write_card(model_dir: Path, eval_jsons: list[Path], train_command: str, eval
     for k, v in agreement.items():
         lines.append(f"- {k}: the secure output is identical to the MPC-aware plaintext output for {100 * v:.1f} % "
                      "of the captions.")
+    if not agreement:
+        lines.append("- This model was not evaluated under secret sharing (`privswarm eval --functions secure`): "
+                     "no secure-vs-plaintext figure is claimed for it.")
     lines += [
         "",
         "Here `test` is the dataset's test split, which uses the training caption styles. `heldout` is a caption "

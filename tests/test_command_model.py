@@ -160,6 +160,7 @@ def test_card_states_the_data_note_and_the_replaced_models_figures(tiny_run, tmp
     em_new, em_old = new["model (mpc) / test"]["exact_match"], old["model (mpc) / test"]["exact_match"]
     assert f"| model (mpc) / test | {len(refs)} | {100 * em_new:.2f} % |" in card
     assert f"| previous model (mpc) / test | {len(refs)} | {100 * em_old:.2f} % |" in card
+    assert "not evaluated under secret sharing" in card
 
 
 # -- evaluation metrics ------------------------------------------------------------------
