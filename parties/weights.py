@@ -634,6 +634,8 @@ def _tensors_in(data: bytearray) -> tuple[dict[str, torch.Tensor], dict]:
         raise ValueError("the header is not a JSON object")
     base, size = 8 + header_len, len(data) - 8 - header_len
     meta = header.pop("__metadata__", None) or {}
+    if not isinstance(meta, dict) or not all(isinstance(v, dict) for v in header.values()):
+        raise ValueError("the header's metadata and tensor entries must be JSON objects")
     spans, tensors = [], {}
     for name, info in header.items():
         start, end = (int(x) for x in info["data_offsets"])

@@ -509,5 +509,9 @@ def test_share_file_tensors_are_views_of_the_file_and_its_layout_is_checked():
     for header, payload, message in bad.values():
         with pytest.raises(ValueError, match=message):
             W._tensors_in(_safetensors_bytes(header, payload))
+    with pytest.raises(ValueError, match="must be JSON objects"):  # a party file's metadata is read with .get
+        W._tensors_in(_safetensors_bytes({"__metadata__": "party 1", **good}, body))
+    with pytest.raises(ValueError, match="must be JSON objects"):
+        W._tensors_in(_safetensors_bytes({"x": [0, 16]}, body[:16]))
     with pytest.raises(ValueError, match="header length"):
         W._tensors_in(bytearray(struct.pack("<Q", 10**9) + b"{}"))
