@@ -18,9 +18,11 @@ Definitions (also in the report):
 - trajectory error: the distance from each trace sample of an airborne UAV to the polyline the
   guard approved (from the position at approval through the plan's waypoints; a refused command's
   plan is holding the position where it was refused), while that plan is the latest decision;
-- formation spacing error: while every UAV flies a mission leg in formation (phase transit), for each pair
-  of members their horizontal distance minus the distance between their slots in the formation in force
-  (the scenario's, then the last approved SetFormation); mean, std and variance over pairs and samples;
+- formation spacing error: for each pair of airborne members that both fly a mission leg in formation
+  (phase transit), their horizontal distance minus the distance between their slots in the formation in
+  force (the scenario's, then the last approved SetFormation); mean, std and variance over pairs and samples.
+  Slots keep the full swarm's indices (uav_node/geometry.py), so a member that went home leaves a gap and
+  the others are still judged against their own slots;
 - obstacle encounter: an airborne UAV within ENCOUNTER_RADIUS_M of a building box or a moving
   obstacle; avoided if the UAV had no contact with that obstacle during the encounter;
 - energy: rotor + avionics energy drawn from each battery (the simulator's power model,
@@ -260,9 +262,11 @@ def _ideal_distances(layout, n: int) -> np.ndarray:
 
 
 def formation_metrics(records_by_uav: dict[int, list[dict]], samples: list[dict], initial=None) -> dict:
-    """Formation keeping while every member flies a formation phase: for each pair of members, the horizontal
+    """Formation keeping: for each pair of airborne members that both fly a formation phase, the horizontal
     distance minus the distance between their slots in the formation in force (rotation-free shape error),
-    plus each member's nearest-neighbour distance; and the minimum separation over all airborne samples."""
+    plus each such member's nearest-neighbour distance; and the minimum separation over all airborne samples.
+    Members that left (home, inspecting, landed) drop out of the pairs instead of voiding the sample: the
+    mission sends one UAV home early, which would otherwise leave no sample at all."""
     timeline = formation_timeline(records_by_uav, initial)
     errors: list[float] = []
     nn_all: list[float] = []
@@ -272,7 +276,6 @@ def formation_metrics(records_by_uav: dict[int, list[dict]], samples: list[dict]
               for u, recs in records_by_uav.items()}
     idx = dict.fromkeys(cycles, 0)
     phase = dict.fromkeys(cycles)
-    iu = np.triu_indices(n, 1)
     for s in samples:
         pos = np.asarray(s["pos"], dtype=float)
         airborne = [i for i in range(len(pos)) if not s["landed"][i]]
@@ -283,11 +286,13 @@ def formation_metrics(records_by_uav: dict[int, list[dict]], samples: list[dict]
         if len(airborne) > 1:
             d3 = np.linalg.norm(pos[airborne][:, None, :] - pos[airborne][None, :, :], axis=-1)
             min_sep = min(min_sep, float(d3[np.triu_indices(len(airborne), 1)].min()))
-        if n < 2 or len(airborne) < n or not timeline or not all(phase.get(u) in FORMATION_PHASES for u in cycles):
+        flying = [u for u in airborne if u < n and phase.get(u) in FORMATION_PHASES]
+        if n < 2 or len(flying) < 2 or not timeline:
             continue
         layout = [lay for t, lay in timeline if t <= s["t"]][-1]
-        d = np.linalg.norm(pos[:, None, :2] - pos[None, :, :2], axis=-1)
-        errors.extend((d - _ideal_distances(layout, n))[iu].tolist())
+        d = np.linalg.norm(pos[flying][:, None, :2] - pos[flying][None, :, :2], axis=-1)
+        ideal = _ideal_distances(layout, n)[np.ix_(flying, flying)]
+        errors.extend((d - ideal)[np.triu_indices(len(flying), 1)].tolist())
         np.fill_diagonal(d, np.inf)
         nn_all.extend(float(x) for x in d.min(axis=1))
     return {

@@ -200,6 +200,24 @@ def test_formation_error_compares_pair_distances_with_the_formation_in_force():
     assert changed["pair_samples"] == 3 and changed["spacing_error_mean_abs_m"] != out["spacing_error_mean_abs_m"]
 
 
+def test_formation_error_keeps_judging_the_members_left_when_one_goes_home():
+    from types import SimpleNamespace
+
+    line = SimpleNamespace(shape="line", spacing=6.0, heading_deg=0.0)  # slots at y = 0, +6, -6
+    recs = {u: [{"type": "cycle", "t_vehicle": 0.0, "phase": "transit"}] for u in range(3)}
+    recs[1].append({"type": "cycle", "t_vehicle": 5.0, "phase": "returning"})
+    samples = [_sample(1.0, [[0, 0, -20], [0, 6.5, -20], [0, -6, -20]]),
+               _sample(6.0, [[0, 0, -20], [40, 40, -20], [0, -7, -20]]),  # member 1 flies home
+               _sample(9.0, [[0, 0, -20], [40, 40, 0], [0, -5, -20]], landed=[False, True, False])]
+    out = formation_metrics(recs, samples, line)
+    # sample 1: three pairs as before; samples 2 and 3: only the pair (0, 2), against their own slots (6 m apart)
+    errors = [0.5, 0.0, 0.5, 1.0, -1.0]
+    assert out["pair_samples"] == 5
+    assert out["spacing_error_mean_m"] == pytest.approx(np.mean(errors), abs=1e-3)
+    assert out["spacing_std_m"] == pytest.approx(float(np.std(errors)), abs=1e-3)
+    assert out["nearest_neighbour_m"]["n"] == 3 + 2 + 2
+
+
 def test_no_fly_zone_incursions_count_entries_not_samples():
     samples = [_sample(t, [[0, 0, -20]], nfz=[z]) for t, z in
                [(0.0, []), (0.1, ["NFZ-1"]), (0.2, ["NFZ-1"]), (0.3, []), (0.4, ["NFZ-1"])]]
