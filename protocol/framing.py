@@ -38,42 +38,49 @@ CODE_DTYPES = {code: dtype for dtype, code in DTYPE_CODES.items()}
 _NP_DTYPES = {1: np.dtype("<i8"), 2: np.dtype("u1")}
 
 
+_LABEL_CACHE: dict[str, bytes] = {}
+_LABEL_CACHE_MAX = 4096
+"""Distinct op labels kept encoded (the engine uses a few dozen; the bound only guards against misuse)."""
+_NO_DIMS = (0,) * MAX_DIMS
+_MAX_DIM = (1 << 32) - 1
+
+
 def _label_bytes(label: str) -> bytes:
-    raw = label.encode("ascii", "replace")[:LABEL_BYTES]
-    return raw.ljust(LABEL_BYTES, b"\0")
+    """The label's 16-byte wire field, memoised: every frame of a round encodes and checks it."""
+    raw = _LABEL_CACHE.get(label)
+    if raw is None:
+        raw = label.encode("ascii", "replace")[:LABEL_BYTES].ljust(LABEL_BYTES, b"\0")
+        if len(_LABEL_CACHE) < _LABEL_CACHE_MAX:
+            _LABEL_CACHE[label] = raw
+    return raw
 
 
 def encode_frame(
     tensor: torch.Tensor, *, session_id: bytes, seq: int, sender: int, receiver: int, label: str
 ) -> bytes:
-    """Serialise one tensor into a frame."""
-    if tensor.dtype not in DTYPE_CODES:
+    """Serialise one tensor into a frame (header and payload copied once, into the returned bytes)."""
+    code = DTYPE_CODES.get(tensor.dtype)
+    if code is None:
         raise FrameError(f"unsupported dtype on the wire: {tensor.dtype}")
-    if tensor.dim() > MAX_DIMS:
-        raise FrameError(f"at most {MAX_DIMS} dimensions on the wire, got {tensor.dim()}")
+    shape = tensor.shape
+    ndim = len(shape)
+    if ndim > MAX_DIMS:
+        raise FrameError(f"at most {MAX_DIMS} dimensions on the wire, got {ndim}")
     if len(session_id) != SESSION_ID_BYTES:
         raise FrameError("session id must be 16 bytes")
-    shape = list(tensor.shape) + [0] * (MAX_DIMS - tensor.dim())
-    if any(d >= 1 << 32 for d in shape):
+    if ndim and max(shape) > _MAX_DIM:
         raise FrameError("dimension too large for the wire format")
-    payload = tensor.detach().contiguous().numpy().tobytes()
-    if len(payload) > MAX_PAYLOAD_BYTES:
-        raise FrameError(f"payload of {len(payload)} bytes exceeds the {MAX_PAYLOAD_BYTES}-byte limit")
+    array = tensor.detach().contiguous().numpy()
+    nbytes = array.nbytes
+    if nbytes > MAX_PAYLOAD_BYTES:
+        raise FrameError(f"payload of {nbytes} bytes exceeds the {MAX_PAYLOAD_BYTES}-byte limit")
     header = HEADER.pack(
-        MAGIC,
-        PROTOCOL_VERSION,
-        DTYPE_CODES[tensor.dtype],
-        tensor.dim(),
-        sender,
-        receiver,
-        0,
-        session_id,
-        seq,
-        _label_bytes(label),
-        *shape,
-        len(payload),
+        MAGIC, PROTOCOL_VERSION, code, ndim, sender, receiver, 0, session_id, seq, _label_bytes(label),
+        *shape, *_NO_DIMS[ndim:], nbytes,
     )
-    return header + payload
+    if not nbytes:
+        return header
+    return b"".join((header, array.reshape(-1).view(np.uint8)))
 
 
 def decode_frame(
@@ -103,11 +110,12 @@ def decode_frame(
         raise FrameError(f"protocol version {version} not supported (expected {PROTOCOL_VERSION})")
     if flags != 0:
         raise FrameError("unknown frame flags")
-    if dcode not in CODE_DTYPES:
+    f_dtype = CODE_DTYPES.get(dcode)
+    if f_dtype is None:
         raise FrameError(f"unknown dtype code {dcode}")
-    if CODE_DTYPES[dcode] != dtype:
-        raise FrameError(f"dtype mismatch: expected {dtype}, frame has {CODE_DTYPES[dcode]}")
-    if ndim > MAX_DIMS or any(d != 0 for d in dims[ndim:]):
+    if f_dtype != dtype:
+        raise FrameError(f"dtype mismatch: expected {dtype}, frame has {f_dtype}")
+    if ndim > MAX_DIMS or dims[ndim:] != _NO_DIMS[ndim:]:
         raise FrameError("malformed shape field")
     if f_sender != sender or f_receiver != receiver:
         raise FrameError(
@@ -120,8 +128,8 @@ def decode_frame(
     if f_label != _label_bytes(label):
         got = f_label.rstrip(b"\0").decode("ascii", "replace")
         raise FrameError(f"op label '{got}', expected '{label}' (parties out of step)")
-    f_shape = tuple(dims[:ndim])
-    if shape is not None and f_shape != tuple(shape):
+    f_shape = dims[:ndim]
+    if shape is not None and f_shape != shape and f_shape != tuple(shape):
         raise FrameError(f"shape {f_shape}, expected {tuple(shape)}")
     np_dtype = _NP_DTYPES[dcode]
     expected_len = math.prod(f_shape) * np_dtype.itemsize  # Python ints: no overflow
