@@ -16,6 +16,7 @@ once, under the caller's label.  Each branch keeps its own label stack.
 
 from __future__ import annotations
 
+import queue
 import threading
 from collections.abc import Callable
 from typing import Any
@@ -36,8 +37,10 @@ class _Branch:
     def __init__(self, fn: Callable[[], Any], stack: list[str]) -> None:
         self.fn = fn
         self.stack = list(stack)
-        self.go = threading.Semaphore(0)
-        self.paused = threading.Semaphore(0)
+        # Hand-over signals: counting like Semaphore(0), but C-implemented (a round trip between two threads
+        # costs ~20 us of CPU here against ~35-45 us through threading.Semaphore's Python-level Condition).
+        self.go: queue.SimpleQueue[None] = queue.SimpleQueue()
+        self.paused: queue.SimpleQueue[None] = queue.SimpleQueue()
         self.request: Request | None = None
         self.reply: dict[int, torch.Tensor] = {}
         self.result: Any = None
@@ -100,22 +103,22 @@ def run_parallel(party: Party, *fns: Callable[[], Any]) -> list[Any]:
         if br is None:
             return real(sends, expect)
         br.request = (sends, expect)
-        br.paused.release()
-        br.go.acquire()
+        br.paused.put(None)
+        br.go.get()
         if br.abort:
             raise _Aborted
         return br.reply
 
     def body(br: _Branch) -> None:
         local.branch = br
-        br.go.acquire()
+        br.go.get()
         try:
             if not br.abort:
                 br.result = br.fn()
         except BaseException as exc:  # handed to the caller's thread below
             br.error = exc
         br.done = True
-        br.paused.release()
+        br.paused.put(None)
 
     threads = [threading.Thread(target=body, args=(br,), name=f"branch-{k}", daemon=True)
                for k, br in enumerate(branches)]
@@ -127,8 +130,8 @@ def run_parallel(party: Party, *fns: Callable[[], Any]) -> list[Any]:
         while live:
             for br in live:  # each branch runs alone up to its next exchange (or its end), in order
                 meter._stack = br.stack
-                br.go.release()
-                br.paused.acquire()
+                br.go.put(None)
+                br.paused.get()
             meter._stack = base_stack
             failed = [br.error for br in live if br.error is not None]
             if failed:
@@ -145,8 +148,8 @@ def run_parallel(party: Party, *fns: Callable[[], Any]) -> list[Any]:
             if not br.done:
                 br.abort = True
                 meter._stack = br.stack
-                br.go.release()
-                br.paused.acquire()
+                br.go.put(None)
+                br.paused.get()
         meter._stack = base_stack
         del party.exchange
         for t in threads:
