@@ -101,8 +101,10 @@ def _truncate(
     with party.label("trunc"):
         if i == d:
             # K(d, p1) = prg_next, K(p2, d) = prg_prev.
-            r1, u1, v1, *mask_d1 = (party.prg_next.random(shape) for _ in range(3 + n_masks))
-            r2, *mask_d2 = (party.prg_prev.random(shape) for _ in range(1 + n_masks))
+            # One draw per PRG for all its masks: the same keystream bytes, in the same order, as one draw
+            # per mask (the rows of the batch), for one PRG call instead of up to four.
+            r1, u1, v1, *mask_d1 = party.prg_next.random((3 + n_masks, *shape))
+            r2, *mask_d2 = party.prg_prev.random((1 + n_masks, *shape))
             r = r1 + r2
             u = (r & _LOW63) >> bits
             v = (r < 0).to(RING_DTYPE)
@@ -112,7 +114,7 @@ def _truncate(
                 party.exchange({p2: torch.stack([u - u1, v - v1])}, {})
             return reshare_2of2(party, roles, None, shape, frac_out)
         if i == p1:
-            r1, u1, v1, *mask_d1 = (party.prg_prev.random(shape) for _ in range(3 + n_masks))
+            r1, u1, v1, *mask_d1 = party.prg_prev.random((3 + n_masks, *shape))
             mine = own + r1 + _BIAS
             expect = {p2: (shape, RING_DTYPE)}
             if helper_contributes:
@@ -124,7 +126,7 @@ def _truncate(
             y = ((c & _LOW63) >> bits) - u1 + e * _pow2(63 - bits) - _pow2(TRUNC_SAFE_BITS - bits)
             return reshare_2of2(party, roles, y, shape, frac_out)
         # opener 2: K(p2, d) = prg_next.
-        r2, *mask_d2 = (party.prg_next.random(shape) for _ in range(1 + n_masks))
+        r2, *mask_d2 = party.prg_next.random((1 + n_masks, *shape))
         mine = own + r2
         got = party.exchange(
             {p1: mine - mask_d2[0] if helper_contributes else mine},
