@@ -10,7 +10,6 @@ from __future__ import annotations
 import contextlib
 import time
 from collections import defaultdict
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 
@@ -45,16 +44,9 @@ class Meter:
     def current(self) -> str:
         return self._stack[-1] if self._stack else "-"
 
-    @contextlib.contextmanager
-    def label(self, name: str) -> Iterator[None]:
-        self._stack.append(name)
-        path = self.path
-        started = time.perf_counter()
-        try:
-            yield
-        finally:
-            self.seconds_by_label[path] += time.perf_counter() - started
-            self._stack.pop()
+    def label(self, name: str) -> contextlib.AbstractContextManager[None]:
+        """Count the rounds and time inside the block under `name` (appended to the current path)."""
+        return _LabelScope(self, name)
 
     def record_round(self, sent: dict[int, int]) -> None:
         entry = self.by_label[self.path]
@@ -90,3 +82,25 @@ class Meter:
             if len(parts) <= depth:
                 out.setdefault(path, {"rounds": 0, "bytes": 0, "messages": 0})["ms"] = round(seconds * 1e3, 3)
         return out
+
+
+class _LabelScope:
+    """Meter.label's context: a plain class, not a contextlib generator, since ops open one or more per
+    round (a generator context costs about twice as much to enter and leave)."""
+
+    __slots__ = ("_meter", "_name", "_path", "_started")
+
+    def __init__(self, meter: Meter, name: str) -> None:
+        self._meter = meter
+        self._name = name
+
+    def __enter__(self) -> None:
+        meter = self._meter
+        meter._stack.append(self._name)
+        self._path = meter.path
+        self._started = time.perf_counter()
+
+    def __exit__(self, *exc: object) -> None:
+        meter = self._meter
+        meter.seconds_by_label[self._path] += time.perf_counter() - self._started
+        meter._stack.pop()

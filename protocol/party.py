@@ -12,7 +12,6 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import os
-from collections.abc import Iterator
 
 import torch
 from cryptography.hazmat.primitives import hashes, serialization
@@ -130,10 +129,9 @@ class Party:
         return dealer
 
     # -- communication --------------------------------------------------------
-    @contextlib.contextmanager
-    def label(self, name: str) -> Iterator[None]:
-        with self.meter.label(name):
-            yield
+    def label(self, name: str) -> contextlib.AbstractContextManager[None]:
+        """The meter's label context itself (not wrapped in a second generator: ops open one per round)."""
+        return self.meter.label(name)
 
     def exchange(
         self,
