@@ -163,7 +163,10 @@ def test_attention_equals_softmax_times_values_in_fewer_rounds():
     fused, plain, fused_rounds, plain_rounds = run_local(prog)[0]
     ref = torch.softmax((_fixed(scores) / 8.0).masked_fill(~mask, -1e4), -1) @ _fixed(values)
     assert float((fused - ref).abs().max()) <= 1e-3
-    assert float((fused - ref).abs().max()) <= float((plain - ref).abs().max()) + 4 * ULP
+    # At least as precise as softmax-then-matmul.  Compared on the mean error: the maxima of the two paths'
+    # independently randomised truncation errors cross in ~1 run in 8 (measured over 25 runs: max 5-15e-5 for
+    # both), while the means stay apart (fused 1.1-1.5e-5, plain 2.4-2.8e-5 over the same 25 runs).
+    assert float((fused - ref).abs().mean()) <= float((plain - ref).abs().mean())
     assert fused_rounds == plain_rounds - 2
 
 
