@@ -70,73 +70,115 @@ def reshare_2of2(party: Party, roles: tuple[int, int, int], y: torch.Tensor | No
         return AShare(party, comp_d, comp_p1, frac)
     if i == p1:
         comp_p1 = party.prg_prev.random(shape)
-        got = party.exchange({p2: y - comp_p1}, {p2: (shape, RING_DTYPE)})
-        return AShare(party, comp_p1, (y - comp_p1) + got[p2], frac)
+        masked = y - comp_p1
+        got = party.exchange({p2: masked}, {p2: (shape, RING_DTYPE)})
+        return AShare(party, comp_p1, masked + got[p2], frac)
     comp_d = party.prg_next.random(shape)
-    got = party.exchange({p1: y - comp_d}, {p1: (shape, RING_DTYPE)})
-    return AShare(party, got[p1] + (y - comp_d), comp_d, frac)
+    masked = y - comp_d
+    got = party.exchange({p1: masked}, {p1: (shape, RING_DTYPE)})
+    return AShare(party, got[p1] + masked, comp_d, frac)
+
+
+def _check_bits(bits: int | torch.Tensor) -> None:
+    if isinstance(bits, torch.Tensor):
+        if bits.numel() and not (0 < int(bits.min()) and int(bits.max()) < 63):
+            raise ShareError("truncation bits must be in 1..62")
+    elif not 0 < bits < 63:
+        raise ShareError(f"truncation bits must be in 1..62, got {bits}")
 
 
 def _truncate(
     party: Party,
     roles: tuple[int, int, int],
-    own: torch.Tensor,
+    own: torch.Tensor | None,
     bits: int | torch.Tensor,
     frac_out: int,
     helper_contributes: bool,
+    shape: tuple[int, ...] | None = None,
+    checked: bool = False,
 ) -> AShare:
     """Core of truncation: the openers' contributions `own` (and the helper's, if
     `helper_contributes`) add up to the value v; returns floor(v / 2^bits) (or one more).
-    `bits` may be a tensor of per-element amounts (broadcast against `own`)."""
-    if isinstance(bits, torch.Tensor):
-        if bits.numel() and not (0 < int(bits.min()) and int(bits.max()) < 63):
-            raise ShareError("truncation bits must be in 1..62")
-        bits = bits.to(RING_DTYPE)
-    elif not 0 < bits < 63:
-        raise ShareError(f"truncation bits must be in 1..62, got {bits}")
+    `bits` may be a tensor of per-element amounts (broadcast against `own`).
+    The helper may pass own=None when it does not contribute (then `shape` is required);
+    `checked` skips the range check of `bits` when the caller has done it.
+
+    The arithmetic is written with few torch calls (this runs on nearly every round), using
+    ring identities that give the same values mod 2^64 as the textbook form, with
+    c_msb = [c < 0] and the arithmetic shift c >> m = ((c & (2^63 - 1)) >> m) - c_msb 2^(63-m):
+      opener 1: y = (c >> m) - u1 - 2^(62-m) + where(c_msb, 2 - v1, v1) 2^(63-m)
+                  (the textbook (c & low63) >> m - u1 + (c_msb + (1 - 2 c_msb) v1) 2^(63-m) - 2^(62-m));
+      opener 2: y = where(c_msb, -v2, v2) 2^(63-m) - u2   (the textbook -u2 + (1 - 2 c_msb) v2 2^(63-m));
+      helper: v = [r < 0] as r's arithmetic shift by 63, negated.
+    Every message carries exactly the textbook values, and the PRG draws are unchanged.
+    """
+    if not checked:
+        _check_bits(bits)
+    tensor_bits = isinstance(bits, torch.Tensor)
+    if tensor_bits:
+        bits = bits.to(RING_DTYPE)  # no copy when already int64, as truncate_many's are
     d, p1, p2 = roles
     i = party.index
-    shape = tuple(own.shape)
-    n_masks = 1 if helper_contributes else 0
+    if shape is None:
+        shape = tuple(own.shape)
     with party.label("trunc"):
         if i == d:
             # K(d, p1) = prg_next, K(p2, d) = prg_prev.
             # One draw per PRG for all its masks: the same keystream bytes, in the same order, as one draw
             # per mask (the rows of the batch), for one PRG call instead of up to four.
-            r1, u1, v1, *mask_d1 = party.prg_next.random((3 + n_masks, *shape))
-            r2, *mask_d2 = party.prg_prev.random((1 + n_masks, *shape))
-            r = r1 + r2
-            u = (r & _LOW63) >> bits
-            v = (r < 0).to(RING_DTYPE)
             if helper_contributes:
-                party.exchange({p1: own + mask_d2[0], p2: torch.stack([u - u1, v - v1, own + mask_d1[0]])}, {})
+                r1, u1, v1, mask_d1 = party.prg_next.random((4, *shape))
+                r2, mask_d2 = party.prg_prev.random((2, *shape))
             else:
-                party.exchange({p2: torch.stack([u - u1, v - v1])}, {})
+                r1, u1, v1 = party.prg_next.random((3, *shape))
+                r2 = party.prg_prev.random(shape)
+            r = r1 + r2
+            msg = torch.empty((3 if helper_contributes else 2, *shape), dtype=RING_DTYPE)
+            # u - u1 with u = (r & (2^63 - 1)) >> m; v - v1 with v = [r < 0] = -(r >> 63).
+            torch.sub(torch.bitwise_and(r, _LOW63).bitwise_right_shift_(bits), u1, out=msg[0])
+            torch.sub(r.bitwise_right_shift_(63).neg_(), v1, out=msg[1])
+            if helper_contributes:
+                torch.add(own, mask_d1, out=msg[2])
+                party.exchange({p1: own + mask_d2, p2: msg}, {})
+            else:
+                party.exchange({p2: msg}, {})
             return reshare_2of2(party, roles, None, shape, frac_out)
         if i == p1:
-            r1, u1, v1, *mask_d1 = party.prg_prev.random((3 + n_masks, *shape))
-            mine = own + r1 + _BIAS
+            if helper_contributes:
+                r1, u1, v1, mask_d1 = party.prg_prev.random((4, *shape))
+            else:
+                r1, u1, v1 = party.prg_prev.random((3, *shape))
+            mine = r1.add_(own).add_(_BIAS)  # own + r1 + 2^62; r1 is this call's own buffer
             expect = {p2: (shape, RING_DTYPE)}
             if helper_contributes:
                 expect[d] = (shape, RING_DTYPE)
-            got = party.exchange({p2: mine - mask_d1[0] if helper_contributes else mine}, expect)
-            c = mine + got[p2] + (got[d] if helper_contributes else 0)
-            c_msb = (c < 0).to(RING_DTYPE)
-            e = c_msb + (1 - 2 * c_msb) * v1
-            y = ((c & _LOW63) >> bits) - u1 + e * _pow2(63 - bits) - _pow2(TRUNC_SAFE_BITS - bits)
+            got = party.exchange({p2: mine - mask_d1 if helper_contributes else mine}, expect)
+            c = mine + got[p2]
+            if helper_contributes:
+                c.add_(got[d])
+            w = torch.where(c < 0, 2 - v1, v1)
+            y = c.bitwise_right_shift_(bits).sub_(u1)
+            if tensor_bits:
+                y.add_(w.mul_(_pow2(63 - bits))).sub_(_pow2(TRUNC_SAFE_BITS - bits))
+            else:
+                y.add_(w, alpha=1 << (63 - bits)).sub_(1 << (TRUNC_SAFE_BITS - bits))
             return reshare_2of2(party, roles, y, shape, frac_out)
         # opener 2: K(p2, d) = prg_next.
-        r2, *mask_d2 = party.prg_next.random((1 + n_masks, *shape))
-        mine = own + r2
+        if helper_contributes:
+            r2, mask_d2 = party.prg_next.random((2, *shape))
+        else:
+            r2 = party.prg_next.random(shape)
+        mine = r2.add_(own)
         got = party.exchange(
-            {p1: mine - mask_d2[0] if helper_contributes else mine},
-            {p1: (shape, RING_DTYPE), d: ((2 + n_masks, *shape), RING_DTYPE)},
+            {p1: mine - mask_d2 if helper_contributes else mine},
+            {p1: (shape, RING_DTYPE), d: ((3 if helper_contributes else 2, *shape), RING_DTYPE)},
         )
         from_d = got[d]
-        c = mine + got[p1] + (from_d[2] if helper_contributes else 0)
-        c_msb = (c < 0).to(RING_DTYPE)
-        e = (1 - 2 * c_msb) * from_d[1]
-        y = -from_d[0] + e * _pow2(63 - bits)
+        c = mine + got[p1]
+        if helper_contributes:
+            c.add_(from_d[2])
+        v2 = from_d[1] * _pow2(63 - bits)
+        y = torch.where(c < 0, -v2, v2).sub_(from_d[0])
         return reshare_2of2(party, roles, y, shape, frac_out)
 
 
@@ -167,12 +209,22 @@ def truncate_many(party: Party, terms: list[tuple[torch.Tensor, int, int]]) -> l
     """
     if not terms:
         return []
-    for _, frac_in, frac_out in terms:
-        if frac_out >= frac_in:
+    amounts = [frac_in - frac_out for _, frac_in, frac_out in terms]
+    for m in amounts:
+        if m < 1:
             raise ShareError("truncate_many terms must drop at least one fractional bit")
+        _check_bits(m)  # here in Python, not as a min/max over a tensor of per-element amounts
+    roles = _roles(party)
+    uniform = all(m == amounts[0] for m in amounts)
+    if len(terms) == 1:  # the same values as the flattened batch of one, without the copies
+        z, _, frac_out = terms[0]
+        return [_truncate(party, roles, z, amounts[0], frac_out, helper_contributes=True, checked=True)]
     flat = torch.cat([z.reshape(-1) for z, _, _ in terms])
-    bits = torch.cat([torch.full((z.numel(),), fi - fo, dtype=RING_DTYPE) for z, fi, fo in terms])
-    out = _truncate(party, _roles(party), flat, bits, 0, helper_contributes=True)
+    # A shift by an int where all terms drop the same number of bits (mul_many's usual case) is the
+    # same as by a tensor of that amount, in fewer torch calls.
+    bits = amounts[0] if uniform else torch.cat(
+        [torch.full((z.numel(),), m, dtype=RING_DTYPE) for (z, _, _), m in zip(terms, amounts, strict=True)])
+    out = _truncate(party, roles, flat, bits, 0, helper_contributes=True, checked=True)
     shares, start = [], 0
     for z, _, frac_out in terms:
         end = start + z.numel()
@@ -198,8 +250,8 @@ def truncate(x: AShare, bits: int) -> AShare:
     roles = _roles(x.party)
     d, p1, _ = roles
     i = x.party.index
-    own = torch.zeros_like(x.a) if i == d else (x.a + x.b if i == p1 else x.b)
-    return _truncate(x.party, roles, own, bits, x.frac - bits, helper_contributes=False)
+    own = None if i == d else (x.a + x.b if i == p1 else x.b)  # the helper contributes nothing
+    return _truncate(x.party, roles, own, bits, x.frac - bits, helper_contributes=False, shape=tuple(x.shape))
 
 
 def rescale(x: AShare, frac: int) -> AShare:
