@@ -26,7 +26,7 @@ import torch
 from protocol.errors import ShareError
 from protocol.party import Party
 from protocol.ring import FRAC_BITS, RING_DTYPE, TRUNC_SAFE_BITS, encode
-from protocol.shares import AShare
+from protocol.shares import AShare, broadcasts
 
 _LOW63 = (1 << 63) - 1
 _BIAS = 1 << TRUNC_SAFE_BITS  # makes every |x| < 2^62 non-negative with top bit 0
@@ -279,11 +279,8 @@ def mul(x: AShare, y: AShare, out_frac: int | None = None) -> AShare:
     """Element-wise product (broadcasting); truncated to out_frac (default max of the inputs')."""
     if x.party is not y.party:
         raise ShareError("shares belong to different parties or sessions")
-    try:
-        if x.shape != y.shape:  # equal shapes broadcast; torch.broadcast_shapes costs ~25 us a call
-            torch.broadcast_shapes(x.shape, y.shape)
-    except RuntimeError as exc:
-        raise ShareError(f"cannot multiply shapes {tuple(x.shape)} and {tuple(y.shape)}") from exc
+    if x.shape != y.shape and not broadcasts(x.shape, y.shape):
+        raise ShareError(f"cannot multiply shapes {tuple(x.shape)} and {tuple(y.shape)}")
     with x.party.label("mul"):
         z = x.a * (y.a + y.b) + x.b * y.a
         return _finish_product(x.party, z, x.frac + y.frac, _default_out_frac(x, y, out_frac))

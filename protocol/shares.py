@@ -36,13 +36,17 @@ def _check_same(x: _Share, y: _Share) -> None:
         raise ShareError("shares belong to different parties or sessions")
 
 
+def broadcasts(x: Sequence[int], y: Sequence[int]) -> bool:
+    """Whether two shapes broadcast (torch's rules: aligned from the last axis, each pair of
+    sizes equal or one of them 1; missing leading axes broadcast).  Written out because
+    torch.broadcast_shapes costs ~25 us a call and its first call imports sympy through
+    torch.fx (several hundred ms per process)."""
+    return all(a == b or a == 1 or b == 1 for a, b in zip(reversed(x), reversed(y), strict=False))
+
+
 def _check_broadcast(x: _Share, shape) -> None:
-    if x.shape == shape:  # the common case; torch.broadcast_shapes costs ~25 us a call
-        return
-    try:
-        torch.broadcast_shapes(x.shape, tuple(shape))
-    except RuntimeError:
-        raise ShareError(f"shapes {tuple(x.shape)} and {tuple(shape)} do not broadcast") from None
+    if x.shape != shape and not broadcasts(x.shape, shape):  # equal shapes (the common case) broadcast
+        raise ShareError(f"shapes {tuple(x.shape)} and {tuple(shape)} do not broadcast")
 
 
 class _Share:
