@@ -133,15 +133,13 @@ def _truncate(
                 r1, u1, v1 = party.prg_next.random((3, *shape))
                 r2 = party.prg_prev.random(shape)
             r = r1 + r2
-            msg = torch.empty((3 if helper_contributes else 2, *shape), dtype=RING_DTYPE)
-            # u - u1 with u = (r & (2^63 - 1)) >> m; v - v1 with v = [r < 0] = -(r >> 63).
-            torch.sub(torch.bitwise_and(r, _LOW63).bitwise_right_shift_(bits), u1, out=msg[0])
-            torch.sub(r.bitwise_right_shift_(63).neg_(), v1, out=msg[1])
+            # u - u1 with u = (r & (2^63 - 1)) >> m; v - v1 with v = [r < 0] = -(r >> 63); in place on fresh tensors.
+            u_masked = torch.bitwise_and(r, _LOW63).bitwise_right_shift_(bits).sub_(u1)
+            v_masked = r.bitwise_right_shift_(63).neg_().sub_(v1)
             if helper_contributes:
-                torch.add(own, mask_d1, out=msg[2])
-                party.exchange({p1: own + mask_d2, p2: msg}, {})
+                party.exchange({p1: own + mask_d2, p2: torch.stack([u_masked, v_masked, own + mask_d1])}, {})
             else:
-                party.exchange({p2: msg}, {})
+                party.exchange({p2: torch.stack([u_masked, v_masked])}, {})
             return reshare_2of2(party, roles, None, shape, frac_out)
         if i == p1:
             if helper_contributes:
