@@ -15,8 +15,8 @@ from uav_node import commands as cl
 MAX_SHIPPED_MB = 20.0  # the bound on what the repository carries
 FRESH_SEED = 987  # not the dataset's seed 0: captions the model has not been trained on
 FRESH_SAMPLES = 120
-# A regression guard, not the target: the shipped model measures 87.6 % exact match on the 3000-caption test
-# split (dataset generator v3) and 88.3 % on these 120 fresh captions (the 95 % is not reached yet; see
+# A regression guard, not the target: the shipped model measures 90.6 % exact match on the 3000-caption test
+# split (dataset generator v3) and 94.2 % on these 120 fresh captions (the 95 % is not reached yet; see
 # its model card).  An untrained or swapped model scores about 0 %, so this still fails on a broken model or
 # tokenizer.
 MIN_EXACT_MATCH = 0.75

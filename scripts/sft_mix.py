@@ -1,0 +1,87 @@
+"""Build the fine-tuning mixes of the shipped command model's last stages from `privswarm dataset generate` output.
+
+The model card (command_model/default/README.md, dataset.json) names each stage's training rows; this script
+writes them, so a stage can be rerun from the same generator output:
+
+  pool      seed 0's train split + seed 1's train split, shuffled with random.Random("privswarm-sft3"), without
+            captions that occur in seed 0's val, test or heldout files (stage 3 trained on the first 36,000)
+  weighted  the pool's rows after the first 36,000, each kept with probability
+            min(1, WEIGHT_FLOOR + WEIGHT_GAIN * (1 - exact match of its command kind)), the kind's exact match
+            being the previous default's on seed 0's test split rounded to 0.1 %; so the kinds it got wrong
+            most are all kept
+  fresh     seed 1's val and test splits (never trained on), without seed 0's val/test/heldout captions and
+            the weighted mix's, shuffled with random.Random("privswarm-sft6")
+
+Each mix is written as DIR/train.jsonl plus seed 0's val.jsonl (early stopping on the same rows every stage).
+
+  python scripts/sft_mix.py --seed0 data/dataset --seed1 data/seed1 \
+      --eval command_model/default/previous-eval-mpc.json --mix weighted --out data/sft5
+
+`--eval` is the stage-3 model's report, kept beside the shipped model as previous-eval-mpc.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import random
+import shutil
+from pathlib import Path
+
+STAGE3_ROWS = 36_000  # rows of the pool the previous stage (sft3) trained on, in pool order
+WEIGHT_FLOOR = 0.35  # keep probability of a kind the previous model never got wrong
+WEIGHT_GAIN = 5.0  # per unit of error rate: kinds at <= 87 % exact match are always kept
+
+
+def _rows(path: Path) -> list[dict]:
+    with open(path, encoding="utf-8") as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+def _captions(paths: list[Path]) -> set[str]:
+    return {r["caption"] for p in paths if p.exists() for r in _rows(p)}
+
+
+def pool(seed0: Path, seed1: Path) -> list[dict]:
+    held = _captions([seed0 / f"{s}.jsonl" for s in ("val", "test", "heldout")])
+    rows = [r for r in _rows(seed0 / "train.jsonl") + _rows(seed1 / "train.jsonl") if r["caption"] not in held]
+    random.Random("privswarm-sft3").shuffle(rows)
+    return rows
+
+
+def weighted(seed0: Path, seed1: Path, eval_json: Path) -> list[dict]:
+    by_kind = json.loads(eval_json.read_text())["results"]["model (mpc) / test"]["exact_match_by_type"]
+    rng = random.Random("privswarm-sft5")
+    keep_p = {k: min(1.0, WEIGHT_FLOOR + (1.0 - round(v, 3)) * WEIGHT_GAIN) for k, v in by_kind.items()}
+    keep = [r for r in pool(seed0, seed1)[STAGE3_ROWS:] if rng.random() < keep_p[r["command_json"]["kind"]]]
+    rng.shuffle(keep)
+    return keep
+
+
+def fresh(seed0: Path, seed1: Path, eval_json: Path) -> list[dict]:
+    seen = _captions([seed0 / f"{s}.jsonl" for s in ("val", "test", "heldout")])
+    seen |= {r["caption"] for r in weighted(seed0, seed1, eval_json)}
+    rows = [r for s in ("val", "test") for r in _rows(seed1 / f"{s}.jsonl") if r["caption"] not in seen]
+    random.Random("privswarm-sft6").shuffle(rows)
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--seed0", type=Path, required=True, help="privswarm dataset generate --seed 0 output")
+    ap.add_argument("--seed1", type=Path, required=True, help="privswarm dataset generate --seed 1 --n 120000 output")
+    ap.add_argument("--eval", type=Path, required=True, help="the previous default's eval-mpc.json")
+    ap.add_argument("--mix", choices=("weighted", "fresh"), required=True)
+    ap.add_argument("--out", type=Path, required=True)
+    a = ap.parse_args()
+    rows = (weighted if a.mix == "weighted" else fresh)(a.seed0, a.seed1, a.eval)
+    a.out.mkdir(parents=True, exist_ok=True)
+    with open(a.out / "train.jsonl", "w", encoding="utf-8") as f:
+        for r in rows:
+            f.write(json.dumps(r) + "\n")
+    shutil.copyfile(a.seed0 / "val.jsonl", a.out / "val.jsonl")
+    print(f"{a.mix}: {len(rows)} rows -> {a.out}")
+
+
+if __name__ == "__main__":
+    main()
