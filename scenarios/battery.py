@@ -41,6 +41,7 @@ class Batteries:
             if pct.shape != (n,) or np.any(pct < 0) or np.any(pct > 100):
                 raise ValueError(f"initial_pct needs {n} values in [0, 100]")
             self.energy_j = self.capacity_j * pct / 100.0
+        self.initial_j = self.energy_j.copy()
         self.power_w = np.zeros(n)
 
     def drain(self, thrusts: np.ndarray, armed: np.ndarray, dt: float) -> None:
@@ -50,6 +51,11 @@ class Batteries:
     @property
     def percent(self) -> np.ndarray:
         return 100.0 * self.energy_j / self.capacity_j
+
+    @property
+    def drawn_j(self) -> np.ndarray:
+        """Energy drawn since the start, J: a part-charged pack's missing charge is not energy the UAV used."""
+        return self.initial_j - self.energy_j
 
     @property
     def remaining_wh(self) -> np.ndarray:

@@ -57,7 +57,7 @@ class TraceWriter:
         if self._next_t <= sim.time:  # fell behind (slow ticks): resume the grid from now
             self._next_t = sim.time + self.period_s
         states = sim.states()
-        used = sim.batteries.capacity_j - sim.batteries.energy_j
+        used = sim.batteries.drawn_j
         self._write({
             "type": "sample", "t": round(sim.time, 3),
             "pos": [_r(s.position) for s in states], "vel": [_r(s.velocity) for s in states],
@@ -72,7 +72,7 @@ class TraceWriter:
         if self._file.closed:
             return
         self._collisions(sim)
-        used = sim.batteries.capacity_j - sim.batteries.energy_j
+        used = sim.batteries.drawn_j
         self._write({"type": "end", "t": round(sim.time, 3), "collisions": int(sim.collisions.sum()),
                      "energy_j": _r(used, 2)})
         self._file.close()

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from scenarios.autopilot import FAILSAFE_HOLD_S, LINK_LOSS_TIMEOUT_S, Ack, Gains, Mode
-from scenarios.battery import Batteries, rotor_power_w
+from scenarios.battery import AVIONICS_POWER_W, Batteries, rotor_power_w
 from scenarios.demo_flight import DemoFlight
 from scenarios.frames import mj_to_ned, ned_to_mj
 from scenarios.mjcf import X2_MASS_KG, build_world
@@ -252,6 +252,16 @@ def test_battery_drains_faster_at_higher_thrust() -> None:
     used = start - sim.batteries.energy_j
     assert used[1] > 1.05 * used[0]
     assert used[0] / 8.0 == pytest.approx(s.power_w, rel=0.02)  # the hovering UAV drew hover power throughout
+
+
+def test_energy_drawn_does_not_count_a_part_charged_packs_missing_charge() -> None:
+    hover_n = X2_MASS_KG * 9.81 / 4
+    packs = Batteries(2, initial_pct=[37.0, 100.0])
+    assert packs.drawn_j.tolist() == [0.0, 0.0]
+    for _ in range(50):
+        packs.drain(np.full((2, 4), hover_n), np.array([True, True]), 0.1)
+    assert packs.drawn_j[0] > 0.0 and packs.drawn_j[0] == pytest.approx(packs.drawn_j[1])
+    assert packs.drawn_j[0] == pytest.approx((rotor_power_w(np.full((1, 4), hover_n))[0] + AVIONICS_POWER_W) * 5.0)
 
 
 def test_dynamic_obstacle_follows_its_looping_path() -> None:
