@@ -264,6 +264,27 @@ def test_energy_drawn_does_not_count_a_part_charged_packs_missing_charge() -> No
     assert packs.drawn_j[0] == pytest.approx((rotor_power_w(np.full((1, 4), hover_n))[0] + AVIONICS_POWER_W) * 5.0)
 
 
+def test_trace_energy_of_a_part_charged_pack_starts_at_zero(tmp_path) -> None:
+    import json
+
+    from scenarios.trace import TraceWriter
+
+    data = {"name": "test", "buildings": [BUILDING],
+            "swarm": {"size": 2, "homes": [[20.0, 20.0], [20.0, 60.0]], "battery_pct": [37.0, 100.0]}}
+    sim = SwarmSim(parse_scenario(data))
+    trace = TraceWriter(tmp_path / "trace.jsonl", sim)
+    for i in (0, 1):
+        sim.drone(i).arm()
+        sim.drone(i).takeoff(10.0)
+    for _ in range(30):
+        sim.step(0.1)
+        trace.maybe_write(sim)
+    trace.close(sim)
+    end = [json.loads(line) for line in (tmp_path / "trace.jsonl").read_text().splitlines()][-1]
+    assert end["type"] == "end" and 0.0 < end["energy_j"][1] < 5000.0  # ~3 s of take-off power
+    assert end["energy_j"][0] == pytest.approx(end["energy_j"][1], rel=0.05)  # not 63 % of a pack more
+
+
 def test_dynamic_obstacle_follows_its_looping_path() -> None:
     car = {"name": "car", "kind": "ground_vehicle", "path": [[10, 60, -0.75], [90, 60, -0.75]], "speed": 8.0}
     sim = make_sim(obstacles=[car])
