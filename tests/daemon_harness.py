@@ -407,6 +407,24 @@ class Collector:
             except queue.Empty:
                 return out
 
+    def collect(self, count: int, timeout_s: float) -> list[tuple[str, bytes]]:
+        """Wait up to ``timeout_s`` for ``count`` samples in all; return what arrived.
+
+        A client's own reply can reach its subscriber before the same sample reaches this one,
+        so counting right after a call returns races the delivery.
+        """
+        out = self.drain()
+        deadline = time.monotonic() + timeout_s
+        while len(out) < count:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                break
+            try:
+                out.append(self.samples.get(timeout=remaining))
+            except queue.Empty:
+                break
+        return out
+
     def close(self) -> None:
         with contextlib.suppress(Exception):
             self._sub.undeclare()

@@ -146,7 +146,7 @@ def test_certificate_of_another_ca_cannot_join(secure, tmp_path, impersonate):
 
 
 # -- reading another UAV's results -------------------------------------------------------------------
-def _spy_on_uav0(d: Daemons, victim) -> list[tuple[str, bytes]]:
+def _spy_on_uav0(d: Daemons, victim, expect: int = 0) -> list[tuple[str, bytes]]:
     """uav-1 subscribes to everything of uav-0's (requests, results, errors) while uav-0 computes."""
     spy = d.open_session("uav-1")
     collectors = [Collector(spy, f"{d.base}/{kind}/uav-0/**") for kind in ("req", "res", "err")]
@@ -156,8 +156,15 @@ def _spy_on_uav0(d: Daemons, victim) -> list[tuple[str, bytes]]:
             assert torch.equal(victim.call("ops.relu", {"x": _relu_input()}, timeout_s=30)["y"], _relu_ref())
         with pytest.raises(MpcRequestError, match="unknown program"):
             victim.call("ops.nope", {"x": _relu_input()}, timeout_s=30)
-        time.sleep(0.5)
-        return [s for c in collectors for s in c.drain()]
+        seen: list = []
+
+        def enough() -> bool:  # the victim's own replies may arrive before the spy's copies
+            seen.extend(s for c in collectors for s in c.drain())
+            return len(seen) >= expect
+
+        wait_until(enough, 10.0)
+        time.sleep(0.5)  # anything late (or, with access control, anything leaked) still shows up
+        return seen + [s for c in collectors for s in c.drain()]
     finally:
         for c in collectors:
             c.close()
@@ -166,7 +173,7 @@ def _spy_on_uav0(d: Daemons, victim) -> list[tuple[str, bytes]]:
 def test_uav_cannot_read_another_uavs_results(secure, open_deployment):
     assert _spy_on_uav0(secure, secure.client("uav-0")) == []
     # without access control the same subscriptions see uav-0's results and error reports
-    seen = _spy_on_uav0(open_deployment, open_deployment.client("uav-0"))
+    seen = _spy_on_uav0(open_deployment, open_deployment.client("uav-0"), expect=6)
     kinds = sorted({key.split("/")[2] for key, _ in seen})
     assert kinds == ["err", "res"] and sum(key.split("/")[2] == "res" for key, _ in seen) == 6
 

@@ -223,7 +223,7 @@ def test_results_go_only_to_the_requesting_client(daemons, uav0):
         spy_client = daemons.client("uav-1", session=spy_session)
         out = spy_client.call("ops.relu", {"x": x}, timeout_s=30)
         assert torch.equal(out["y"], torch.relu(_fixed(x)))
-        assert len(own.drain()) == 3
+        assert len(own.collect(3, timeout_s=10.0)) == 3
     finally:
         for c in [*spies, own]:
             c.close()
