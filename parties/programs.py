@@ -12,12 +12,10 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
-import torch
-
 from protocol import arith, compare, nonlinear
 from protocol.errors import ProtocolError
 from protocol.messages import MAX_INPUT_ELEMENTS
-from protocol.shares import AShare
+from protocol.shares import AShare, broadcast_shape
 
 ProgramFn = Callable[[dict[str, AShare], dict], dict[str, AShare]]
 
@@ -61,21 +59,19 @@ def _bounded_output(shape: tuple[int, ...]) -> None:
 
 
 def _broadcastable(shapes: list[tuple[int, ...]], params: dict) -> None:
-    try:
-        out = torch.broadcast_shapes(*shapes)
-    except RuntimeError:
-        raise ProgramError(f"input shapes {[list(s) for s in shapes]} do not broadcast") from None
-    _bounded_output(tuple(out))
+    out = broadcast_shape(*shapes)
+    if out is None:
+        raise ProgramError(f"input shapes {[list(s) for s in shapes]} do not broadcast")
+    _bounded_output(out)
 
 
 def _matmul_shapes(shapes: list[tuple[int, ...]], params: dict) -> None:
     x, y = shapes
     if len(x) < 2 or len(y) < 2 or x[-1] != y[-2]:
         raise ProgramError(f"cannot multiply matrices of shapes {list(x)} and {list(y)}")
-    try:
-        batch = torch.broadcast_shapes(x[:-2], y[:-2])
-    except RuntimeError:
-        raise ProgramError(f"batch dimensions of {list(x)} and {list(y)} do not broadcast") from None
+    batch = broadcast_shape(x[:-2], y[:-2])
+    if batch is None:
+        raise ProgramError(f"batch dimensions of {list(x)} and {list(y)} do not broadcast")
     _bounded_output((*batch, x[-2], y[-1]))
 
 

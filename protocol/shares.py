@@ -13,6 +13,7 @@ products are truncated exactly when they need to be.
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
@@ -42,6 +43,18 @@ def broadcasts(x: Sequence[int], y: Sequence[int]) -> bool:
     torch.broadcast_shapes costs ~25 us a call and its first call imports sympy through
     torch.fx (several hundred ms per process)."""
     return all(a == b or a == 1 or b == 1 for a, b in zip(reversed(x), reversed(y), strict=False))
+
+
+def broadcast_shape(*shapes: Sequence[int]) -> tuple[int, ...] | None:
+    """The shape that `shapes` broadcast to under torch's rules, or None if they do not broadcast
+    (for request validation, which runs before any torch op: see `broadcasts`)."""
+    out: list[int] = []
+    for sizes in itertools.zip_longest(*(reversed(tuple(s)) for s in shapes), fillvalue=1):
+        big = {n for n in sizes if n != 1}
+        if len(big) > 1:
+            return None
+        out.append(big.pop() if big else 1)
+    return tuple(reversed(out))
 
 
 def _check_broadcast(x: _Share, shape) -> None:

@@ -416,6 +416,29 @@ def test_mul_and_matmul_shape_mismatch():
     assert run0(prog)
 
 
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.lists(st.sampled_from([0, 1, 2, 3]), max_size=4), min_size=1, max_size=3))
+def test_broadcast_shape_follows_torchs_rules(shape_list):
+    try:
+        expected = tuple(torch.broadcast_shapes(*shape_list))
+    except RuntimeError:
+        expected = None
+    assert shares.broadcast_shape(*shape_list) == expected
+    if len(shape_list) == 2:
+        assert shares.broadcasts(*shape_list) == (expected is not None)
+
+
+def test_programs_refuse_shapes_that_do_not_broadcast():
+    from parties.programs import ProgramError, lookup
+
+    lookup("ops.mul", ["x", "y"], {}, [(4, 1, 3), (5, 1)])
+    lookup("ops.matmul", ["x", "y"], {}, [(2, 1, 4, 3), (5, 3, 2)])
+    with pytest.raises(ProgramError, match="do not broadcast"):
+        lookup("ops.mul", ["x", "y"], {}, [(4, 3), (2,)])
+    with pytest.raises(ProgramError, match="do not broadcast"):
+        lookup("ops.matmul", ["x", "y"], {}, [(2, 4, 3), (5, 3, 2)])
+
+
 def test_add_shape_mismatch_raises_share_error():
     # errors.ShareError: "shares were combined incorrectly (different ... shapes ...)"
     def prog(party):
