@@ -11,13 +11,23 @@ writes them, so a stage can be rerun from the same generator output:
             most are all kept
   fresh     seed 1's val and test splits (never trained on), without seed 0's val/test/heldout captions and
             the weighted mix's, shuffled with random.Random("privswarm-sft6")
+  seed2     all of seed 2's train, val and test rows (no earlier stage saw seed 2), without seed 0's
+            val/test/heldout captions, each kept with probability
+            min(1, SEED2_FLOOR + SEED2_GAIN * (1 - exact match of its kind)) under the stage-5 model's
+            eval-mpc.json: a milder weighting than stage 4's, so the kinds already right keep about half
+            their rows; shuffled with random.Random("privswarm-sft7")
+  seed3     seed 3's train split (`privswarm dataset generate --seed 3 --n 120000 --heldout 0`; no earlier
+            stage saw seed 3) without seed 0's val/test/heldout captions, at the natural mix of kinds,
+            shuffled with random.Random("privswarm-sft8")
 
 Each mix is written as DIR/train.jsonl plus seed 0's val.jsonl (early stopping on the same rows every stage).
 
   python scripts/sft_mix.py --seed0 data/dataset --seed1 data/seed1 \
-      --eval command_model/default/previous-eval-mpc.json --mix weighted --out data/sft5
+      --eval command_model/default/stage3-eval-mpc.json --mix weighted --out data/sft5
 
-`--eval` is the stage-3 model's report, kept beside the shipped model as previous-eval-mpc.json.
+`--eval` is the stage-3 model's report for the weighted and fresh mixes, kept beside the shipped model as
+stage3-eval-mpc.json; for seed2 (`--seed2 data/seed2`, which is `privswarm dataset generate --seed 2
+--n 60000 --heldout 0`) it is the stage-5 model's report, kept as previous-eval-mpc.json.
 """
 
 from __future__ import annotations
@@ -31,6 +41,8 @@ from pathlib import Path
 STAGE3_ROWS = 36_000  # rows of the pool the previous stage (sft3) trained on, in pool order
 WEIGHT_FLOOR = 0.35  # keep probability of a kind the previous model never got wrong
 WEIGHT_GAIN = 5.0  # per unit of error rate: kinds at <= 87 % exact match are always kept
+SEED2_FLOOR = 0.5  # stage 6: stage 4's weighting cost Hold 4.5 points until stage 5 restored it; keep more
+SEED2_GAIN = 3.0  # per unit of error rate: kinds at <= 83.3 % exact match are always kept
 
 
 def _rows(path: Path) -> list[dict]:
@@ -66,15 +78,45 @@ def fresh(seed0: Path, seed1: Path, eval_json: Path) -> list[dict]:
     return rows
 
 
+def seed2_weighted(seed0: Path, seed2: Path, eval_json: Path) -> list[dict]:
+    by_kind = json.loads(eval_json.read_text())["results"]["model (mpc) / test"]["exact_match_by_type"]
+    keep_p = {k: min(1.0, SEED2_FLOOR + (1.0 - round(v, 3)) * SEED2_GAIN) for k, v in by_kind.items()}
+    held = _captions([seed0 / f"{s}.jsonl" for s in ("val", "test", "heldout")])
+    rng = random.Random("privswarm-sft7")
+    rows = [r for s in ("train", "val", "test") for r in _rows(seed2 / f"{s}.jsonl") if r["caption"] not in held]
+    keep = [r for r in rows if rng.random() < keep_p[r["command_json"]["kind"]]]
+    rng.shuffle(keep)
+    return keep
+
+
+def seed3_natural(seed0: Path, seed3: Path) -> list[dict]:
+    held = _captions([seed0 / f"{s}.jsonl" for s in ("val", "test", "heldout")])
+    rows = [r for r in _rows(seed3 / "train.jsonl") if r["caption"] not in held]
+    random.Random("privswarm-sft8").shuffle(rows)
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seed0", type=Path, required=True, help="privswarm dataset generate --seed 0 output")
-    ap.add_argument("--seed1", type=Path, required=True, help="privswarm dataset generate --seed 1 --n 120000 output")
-    ap.add_argument("--eval", type=Path, required=True, help="the previous default's eval-mpc.json")
-    ap.add_argument("--mix", choices=("weighted", "fresh"), required=True)
+    ap.add_argument("--seed1", type=Path, help="privswarm dataset generate --seed 1 --n 120000 output")
+    ap.add_argument("--seed2", type=Path, help="privswarm dataset generate --seed 2 --n 60000 --heldout 0 output")
+    ap.add_argument("--seed3", type=Path, help="privswarm dataset generate --seed 3 --n 120000 --heldout 0 output")
+    ap.add_argument("--eval", type=Path, help="the previous default's eval-mpc.json (weighted, fresh, seed2)")
+    ap.add_argument("--mix", choices=("weighted", "fresh", "seed2", "seed3"), required=True)
     ap.add_argument("--out", type=Path, required=True)
     a = ap.parse_args()
-    rows = (weighted if a.mix == "weighted" else fresh)(a.seed0, a.seed1, a.eval)
+    source = {"seed2": "seed2", "seed3": "seed3"}.get(a.mix, "seed1")
+    if getattr(a, source) is None:
+        ap.error(f"--mix {a.mix} needs --{source}")
+    if a.eval is None and a.mix != "seed3":
+        ap.error(f"--mix {a.mix} needs --eval")
+    if a.mix == "seed3":
+        rows = seed3_natural(a.seed0, a.seed3)
+    elif a.mix == "seed2":
+        rows = seed2_weighted(a.seed0, a.seed2, a.eval)
+    else:
+        rows = (weighted if a.mix == "weighted" else fresh)(a.seed0, a.seed1, a.eval)
     a.out.mkdir(parents=True, exist_ok=True)
     with open(a.out / "train.jsonl", "w", encoding="utf-8") as f:
         for r in rows:

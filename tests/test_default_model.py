@@ -16,10 +16,17 @@ MAX_SHIPPED_MB = 20.0  # the issue's bound on what the repository carries
 FRESH_SEED = 987  # not the dataset's seed 0: captions the model has not been trained on
 FRESH_SAMPLES = 120
 # A regression guard, not the target: the shipped model measures 90.6 % exact match on the 3000-caption test
-# split (dataset generator v3) and 94.2 % on these 120 fresh captions (the 95 % is not reached yet; see
+# split (dataset generator v3) and 93.3 % on these 120 fresh captions (the 95 % is not reached yet; see
 # its model card).  An untrained or swapped model scores about 0 %, so this still fails on a broken model or
 # tokenizer.
 MIN_EXACT_MATCH = 0.75
+# The secure demo's formation-change caption with the local time right before the battery: the previous default
+# answered Land for 6 of these 15 (it read the hour as the battery level); the shipped one answers all 15 right.
+TIME_BEFORE_BATTERY = [
+    f"formation change ordered, NFZ-1 active but off the route, local time {hour}:37, {battery}% battery, "
+    "target formation wedge with 6 m spacing, heading 0.0\u00b0."
+    for hour in ("09", "13", "14", "16", "21") for battery in (33, 40, 50)]
+MIN_TIME_BEFORE_BATTERY_RIGHT = 13  # of 15: a margin for a retrained model, well above the previous default's 9
 
 
 def test_shipped_files_and_size():
@@ -54,3 +61,12 @@ def test_shipped_model_writes_the_experts_command_for_fresh_captions(shipped):
     assert exact >= MIN_EXACT_MATCH, [(r["caption"], p) for p, r in zip(preds, rows, strict=True)
                                       if p != r["command"]][:5]
     assert parsed / len(rows) >= 0.98
+
+
+def test_a_local_time_before_the_battery_is_not_read_as_the_battery(shipped):
+    model, tokenizer = shipped
+    want = cl.render(cl.SetFormation(shape="wedge", spacing_m=6, heading_deg=0))
+    preds = generate_commands(model, tokenizer, TIME_BEFORE_BATTERY)
+    right = sum(p == want for p in preds)
+    assert right >= MIN_TIME_BEFORE_BATTERY_RIGHT, [(c[57:80], p) for c, p in zip(TIME_BEFORE_BATTERY, preds,
+                                                                                    strict=True) if p != want]
