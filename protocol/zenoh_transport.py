@@ -219,6 +219,12 @@ class PartyPresence:
         self._subscriber.undeclare()
 
 
+def _peer_aborted(frm: int, frame: bytes, label: str) -> PeerAborted:
+    """The error for an abort frame (empty, or ABORT_TAG + a reason naming no secret) from party `frm`."""
+    cause = _clean_reason(frame[len(ABORT_TAG):].decode("utf-8", "replace")) if frame else None
+    return PeerAborted(f"party {frm} aborted the session (op '{label}')", cause)
+
+
 class ZenohTransport:
     """One party's endpoint of one MPC session over a zenoh session (implements protocol.transport.Transport).
 
@@ -255,6 +261,9 @@ class ZenohTransport:
         self._presence = presence
         self._lost: set[int] = set()
         self._ready: set[int] = set()
+        # (peer, frame) of the first abort frame received: _wait_peer checks it, since a peer that aborts and
+        # closes before this party has seen its subscribers would otherwise stall wait_ready for its timeout
+        self._abort_seen: tuple[int, bytes] | None = None
         self._closed = False
         self._close_lock = threading.Lock()
         self._queues: dict[int, queue.SimpleQueue] = {p: queue.SimpleQueue() for p in self.peers}
@@ -263,7 +272,7 @@ class ZenohTransport:
         try:
             for p in self.peers:
                 self._subs[p] = session.declare_subscriber(
-                    mpc_key(deployment, session_id_hex, p, party), self._make_callback(self._queues[p])
+                    mpc_key(deployment, session_id_hex, p, party), self._make_callback(p, self._queues[p])
                 )
             for p in self.peers:
                 self._pubs[p] = session.declare_publisher(
@@ -288,12 +297,14 @@ class ZenohTransport:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    @staticmethod
-    def _make_callback(q: queue.SimpleQueue) -> Callable[[Any], None]:
+    def _make_callback(self, peer: int, q: queue.SimpleQueue) -> Callable[[Any], None]:
         put = q.put
 
         def on_sample(sample: Any) -> None:
-            put(sample.payload.to_bytes())
+            frame = sample.payload.to_bytes()
+            if (not frame or frame.startswith(ABORT_TAG)) and self._abort_seen is None:
+                self._abort_seen = (peer, frame)
+            put(frame)
 
         return on_sample
 
@@ -324,6 +335,8 @@ class ZenohTransport:
         deadline = time.monotonic() + timeout_s
         delay = 0.0005
         while not pub.matching_status.matching:
+            if self._abort_seen is not None:
+                raise _peer_aborted(*self._abort_seen, "connect")
             if peer in self._lost:
                 raise PeerLost(peer, "connect")
             if self._closed:
@@ -365,8 +378,7 @@ class ZenohTransport:
             if item is _WAKE:
                 continue
             if not item or item.startswith(ABORT_TAG):
-                cause = _clean_reason(item[len(ABORT_TAG):].decode("utf-8", "replace")) if item else None
-                raise PeerAborted(f"party {frm} aborted the session (op '{label}')", cause)
+                raise _peer_aborted(frm, item, label)
             return item
 
     def abort(self, reason: str | None = None) -> None:

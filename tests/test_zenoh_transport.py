@@ -396,6 +396,30 @@ def test_failing_party_aborts_the_others():
     assert elapsed < 10
 
 
+def test_peer_that_aborts_and_leaves_before_this_party_is_ready_fails_it_fast():
+    """A peer can abort (e.g. on a forged frame) and close before this party has seen its subscribers:
+    wait_ready must raise PeerAborted at once, not wait out the ready timeout for a peer that is gone
+    (seen in CI: parties 0 and 2 stalled 30 s on such a session and missed the next request)."""
+    with mesh(parties=(0, 1)) as m:
+        sid = new_session_id().hex()
+        t0 = ZenohTransport(m.sessions[0], DEPLOYMENT, sid, 0, peers=[1], presence=m.presence[0], ready_timeout_s=8)
+        t1 = ZenohTransport(m.sessions[1], DEPLOYMENT, sid, 1, peers=[0], presence=m.presence[1])
+        try:
+            t1.wait_ready(10)  # party 0's subscriber is known: the abort frame reaches it
+            t1.abort("party 1 failed: ProtocolError")
+            t1.close()
+            time.sleep(0.5)  # party 1's subscriber is gone before party 0 looks
+            start = time.monotonic()
+            with pytest.raises(PeerAborted) as info:
+                t0.wait_ready()
+                t0.recv(1, 8, "setup")  # if party 0 still saw party 1's subscriber, the frame is read here
+            assert time.monotonic() - start < 2
+            assert "party 1 aborted" in str(info.value)
+        finally:
+            t0.close()
+            t1.close()
+
+
 # -- (e) order and large frames --------------------------------------------------------
 def test_order_of_1000_frames_and_a_16_mib_frame():
     with mesh(parties=(0, 1)) as m:
