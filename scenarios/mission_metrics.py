@@ -17,7 +17,8 @@ Definitions (also in the report):
   (a batched forward shares every round among its requests);
 - trajectory error: the distance from each trace sample of an airborne UAV to the polyline the
   guard approved (from the position at approval through the plan's waypoints; a refused command's
-  plan is holding the position where it was refused), while that plan is the latest decision;
+  plan is holding the position where it was refused, unless the node's failsafe flew a return home
+  instead, whose plan it then is), while that plan is the latest decision;
 - formation spacing error: for each pair of airborne members that both fly a mission leg in formation
   (phase transit), their horizontal distance minus the distance between their slots in the formation in
   force (the scenario's, then the last approved SetFormation); mean, std and variance over pairs and samples.
@@ -202,9 +203,12 @@ def trajectory_metrics(records_by_uav: dict[int, list[dict]], samples: list[dict
             if r.get("type") != "cycle" or r.get("t_vehicle") is None:
                 continue
             pos = r.get("position")
-            if r.get("decision") == "approved" and r.get("plan_waypoints"):
+            if r.get("plan_waypoints"):  # an approved command, or a failsafe return the node flew on its own
                 plans.append((r["t_vehicle"], np.array([pos] + r["plan_waypoints"], dtype=float)))
-            elif r.get("decision") in ("refused", "observation_error") and not r.get("landed"):
+            elif r.get("landed") or r.get("kept"):  # on the ground, or a failsafe return already under way
+                continue
+            elif (r.get("decision") in ("refused", "observation_error")
+                  or str(r.get("failsafe", "")).endswith("_hold")):
                 plans.append((r["t_vehicle"], np.array([pos], dtype=float)))
         if not plans:
             continue

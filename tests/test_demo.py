@@ -178,6 +178,26 @@ def test_trajectory_error_is_the_distance_to_the_approved_polyline_until_the_nod
     assert out["error_m"]["max"] == pytest.approx(2.0)
 
 
+def test_trajectory_error_follows_the_failsafe_return_of_a_refused_command():
+    """A command refused below the return reserve sends the vehicle home on the node's own plan: that plan is
+    the reference (not holding where it was refused), and a later refusal that keeps the return keeps it."""
+    recs = {0: [
+        {"type": "cycle", "t_vehicle": 0.0, "decision": "refused", "refusal_reason": "low_battery",
+         "position": [10, 0, -20], "failsafe": "low_battery_return", "plan_waypoints": [[0, 0, -20], [0, 0, -5]],
+         "timings_ms": {"cycle": 100}},
+        {"type": "cycle", "t_vehicle": 4.0, "decision": "refused", "refusal_reason": "low_battery",
+         "position": [6, 0, -20], "failsafe": "low_battery_return", "kept": "Return to home",
+         "timings_ms": {"cycle": 100}},
+        {"type": "cycle", "t_vehicle": 8.0, "decision": "refused", "refusal_reason": "into_building",
+         "position": [2, 0, -20], "timings_ms": {"cycle": 100}},
+    ]}
+    samples = [_sample(2.0, [[8, 1, -20]]), _sample(6.0, [[4, 0, -21]]), _sample(8.05, [[2, 0.5, -20]])]
+    out = trajectory_metrics(recs, samples)
+    assert out["error_m"]["n"] == 3
+    assert out["error_m"]["max"] == pytest.approx(1.0)  # on the way home, 1 m off it; then held, 0.5 m off
+    assert out["error_m"]["mean"] == pytest.approx((1.0 + 1.0 + 0.5) / 3, abs=1e-3)
+
+
 def test_formation_error_compares_pair_distances_with_the_formation_in_force():
     from types import SimpleNamespace
 

@@ -411,6 +411,7 @@ def test_decision_loop_continue_refusal_kept_plan_and_lost_link_return(tmp_path)
     assert r["link_pct"] < 100
     r = node.run_cycle()  # the third cycle in a row without a command: the lost-link return, through the guard
     assert r["failsafe"] == "lost_link_return" and r["mavlink"] == ["rtl:ACCEPTED"] and r["phase"] == "on_ground"
+    assert r["plan_waypoints"], r
     assert node.mission.phase is Phase.RETURNING and node.guard.stats.approved == 3
     assert {"observe", "caption", "state", "cycle"} <= set(r["timings_ms"])
 
@@ -455,6 +456,7 @@ def test_a_command_refused_for_low_battery_sends_the_uav_home(tmp_path):
     r = node.run_cycle()
     assert r["decision"] == "refused" and r["refusal_reason"] == "low_battery", r
     assert r["failsafe"] == "low_battery_return" and r["mavlink"] == ["rtl:ACCEPTED"], r
+    assert r["plan_waypoints"] and r["plan_waypoints"][-1][:2] == [5.0, 38.0], r  # the trajectory metric's plan
     assert node.mission.phase is Phase.RETURNING and node.client.calls[-1] == "rtl"
     r = node.run_cycle()  # refused again: the return carries on (no hold)
     assert r["failsafe"] == "low_battery_return" and r["kept"] == "Return to home" and r["mavlink"] == []

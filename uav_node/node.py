@@ -563,6 +563,11 @@ def _r(v: float, n: int = 3) -> float:
     return round(float(v), n)
 
 
+def _waypoints(plan) -> list[list[float]]:
+    """A guard plan's waypoints as the cycle record keeps them (the trajectory metric's reference)."""
+    return [[_r(w.x, 2), _r(w.y, 2), _r(w.z, 2)] for w in plan.waypoints]
+
+
 class UavNode:
     """One UAV's node (see the module docstring); `run()` returns the process exit code."""
 
@@ -824,7 +829,7 @@ class UavNode:
                 if isinstance(verdict, Plan):
                     ex = self.executor.execute(verdict, cmds.render(home), self.cycle, v)
                     rec.update(failsafe="lost_link_return", action=verdict.action.value, mavlink=ex.results,
-                               mavlink_failed=ex.failed)
+                               mavlink_failed=ex.failed, plan_waypoints=_waypoints(verdict))
                     for note in (self.mission.command_started(home, v.airborne) if ex.failed is None else []):
                         rec.setdefault("mission_notes", []).append(note)
                 else:
@@ -879,8 +884,7 @@ class UavNode:
             if isinstance(verdict, Plan):
                 ex = self.executor.execute(verdict, result.text, self.cycle, v)
                 timings["mavlink_send"] = (time.perf_counter() - t) * 1e3
-                rec.update(decision="approved", action=verdict.action.value,
-                           plan_waypoints=[[_r(w.x, 2), _r(w.y, 2), _r(w.z, 2)] for w in verdict.waypoints],
+                rec.update(decision="approved", action=verdict.action.value, plan_waypoints=_waypoints(verdict),
                            mavlink=ex.results, mavlink_failed=ex.failed)
                 if isinstance(cmd, cmds.SetFormation):
                     self.formation_in_force = FormationLayout.of(cmd)
@@ -955,7 +959,7 @@ class UavNode:
             return
         ex = self.executor.execute(verdict, text, self.cycle, v)
         rec.update(failsafe=f"{why}_return", action=verdict.action.value, mavlink=ex.results,
-                   mavlink_failed=ex.failed)
+                   mavlink_failed=ex.failed, plan_waypoints=_waypoints(verdict))
         for note in (self.mission.command_started(home, v.airborne) if ex.failed is None else []):
             rec.setdefault("mission_notes", []).append(note)
 
