@@ -54,24 +54,34 @@ def _captions(paths: list[Path]) -> set[str]:
     return {r["caption"] for p in paths if p.exists() for r in _rows(p)}
 
 
+def _held_out(seed0: Path) -> set[str]:
+    """Captions of seed 0's val, test and heldout files: no stage trains on them."""
+    return _captions([seed0 / f"{s}.jsonl" for s in ("val", "test", "heldout")])
+
+
+def _keep_probability(eval_json: Path, floor: float, gain: float) -> dict[str, float]:
+    """Per command kind: min(1, floor + gain * (1 - the evaluated model's exact match on it, to 0.1 %))."""
+    by_kind = json.loads(eval_json.read_text())["results"]["model (mpc) / test"]["exact_match_by_type"]
+    return {k: min(1.0, floor + (1.0 - round(v, 3)) * gain) for k, v in by_kind.items()}
+
+
 def pool(seed0: Path, seed1: Path) -> list[dict]:
-    held = _captions([seed0 / f"{s}.jsonl" for s in ("val", "test", "heldout")])
+    held = _held_out(seed0)
     rows = [r for r in _rows(seed0 / "train.jsonl") + _rows(seed1 / "train.jsonl") if r["caption"] not in held]
     random.Random("privswarm-sft3").shuffle(rows)
     return rows
 
 
 def weighted(seed0: Path, seed1: Path, eval_json: Path) -> list[dict]:
-    by_kind = json.loads(eval_json.read_text())["results"]["model (mpc) / test"]["exact_match_by_type"]
     rng = random.Random("privswarm-sft5")
-    keep_p = {k: min(1.0, WEIGHT_FLOOR + (1.0 - round(v, 3)) * WEIGHT_GAIN) for k, v in by_kind.items()}
+    keep_p = _keep_probability(eval_json, WEIGHT_FLOOR, WEIGHT_GAIN)
     keep = [r for r in pool(seed0, seed1)[STAGE3_ROWS:] if rng.random() < keep_p[r["command_json"]["kind"]]]
     rng.shuffle(keep)
     return keep
 
 
 def fresh(seed0: Path, seed1: Path, eval_json: Path) -> list[dict]:
-    seen = _captions([seed0 / f"{s}.jsonl" for s in ("val", "test", "heldout")])
+    seen = _held_out(seed0)
     seen |= {r["caption"] for r in weighted(seed0, seed1, eval_json)}
     rows = [r for s in ("val", "test") for r in _rows(seed1 / f"{s}.jsonl") if r["caption"] not in seen]
     random.Random("privswarm-sft6").shuffle(rows)
@@ -79,9 +89,8 @@ def fresh(seed0: Path, seed1: Path, eval_json: Path) -> list[dict]:
 
 
 def seed2_weighted(seed0: Path, seed2: Path, eval_json: Path) -> list[dict]:
-    by_kind = json.loads(eval_json.read_text())["results"]["model (mpc) / test"]["exact_match_by_type"]
-    keep_p = {k: min(1.0, SEED2_FLOOR + (1.0 - round(v, 3)) * SEED2_GAIN) for k, v in by_kind.items()}
-    held = _captions([seed0 / f"{s}.jsonl" for s in ("val", "test", "heldout")])
+    keep_p = _keep_probability(eval_json, SEED2_FLOOR, SEED2_GAIN)
+    held = _held_out(seed0)
     rng = random.Random("privswarm-sft7")
     rows = [r for s in ("train", "val", "test") for r in _rows(seed2 / f"{s}.jsonl") if r["caption"] not in held]
     keep = [r for r in rows if rng.random() < keep_p[r["command_json"]["kind"]]]
@@ -90,7 +99,7 @@ def seed2_weighted(seed0: Path, seed2: Path, eval_json: Path) -> list[dict]:
 
 
 def seed3_natural(seed0: Path, seed3: Path) -> list[dict]:
-    held = _captions([seed0 / f"{s}.jsonl" for s in ("val", "test", "heldout")])
+    held = _held_out(seed0)
     rows = [r for r in _rows(seed3 / "train.jsonl") if r["caption"] not in held]
     random.Random("privswarm-sft8").shuffle(rows)
     return rows
