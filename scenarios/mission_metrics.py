@@ -18,7 +18,9 @@ Definitions (also in the report):
 - trajectory error: the distance from each trace sample of an airborne UAV to the polyline the
   guard approved (from the position at approval through the plan's waypoints; a refused command's
   plan is holding the position where it was refused, unless the node's failsafe flew a return home
-  instead, whose plan it then is), while that plan is the latest decision;
+  instead, whose plan it then is), while that plan is the latest decision.  A decision counts from
+  when and where the node judged it (its `judged_at`), not from its caption: a secure command
+  arrives ~15 s after the caption, and the vehicle flies the previous plan until then;
 - formation spacing error: for each pair of airborne members that both fly a mission leg in formation
   (phase transit), their horizontal distance minus the distance between their slots in the formation in
   force (the scenario's, then the last approved SetFormation); mean, std and variance over pairs and samples.
@@ -202,14 +204,19 @@ def trajectory_metrics(records_by_uav: dict[int, list[dict]], samples: list[dict
         for r in recs:
             if r.get("type") != "cycle" or r.get("t_vehicle") is None:
                 continue
-            pos = r.get("position")
+            # A decision takes effect when the node judged it, from where the vehicle was then (uav_node/node.py
+            # records both as judged_at); until then the vehicle flies the previous plan.  A failsafe taken on
+            # the cycle's own state (lost link) has no later judgement: its caption time and position.
+            judged = r.get("judged_at") or {}
+            t = judged.get("t_vehicle", r["t_vehicle"])
+            pos = judged.get("position", r.get("position"))
             if r.get("plan_waypoints"):  # an approved command, or a failsafe return the node flew on its own
-                plans.append((r["t_vehicle"], np.array([pos] + r["plan_waypoints"], dtype=float)))
+                plans.append((t, np.array([pos] + r["plan_waypoints"], dtype=float)))
             elif r.get("landed") or r.get("kept"):  # on the ground, or a failsafe return already under way
                 continue
             elif (r.get("decision") in ("refused", "observation_error")
                   or str(r.get("failsafe", "")).endswith("_hold")):
-                plans.append((r["t_vehicle"], np.array([pos], dtype=float)))
+                plans.append((t, np.array([pos], dtype=float)))
         if not plans:
             continue
         times = [p[0] for p in plans]
@@ -251,7 +258,8 @@ def formation_timeline(records_by_uav: dict[int, list[dict]], initial) -> list[t
         for r in recs:
             if r.get("type") == "cycle" and r.get("decision") == "approved" and r.get("command_kind") == "formation":
                 try:
-                    changes.append((r["t_vehicle"], FormationLayout.of(cmds.parse(r["command"]))))
+                    t = (r.get("judged_at") or {}).get("t_vehicle", r["t_vehicle"])  # in force once judged
+                    changes.append((t, FormationLayout.of(cmds.parse(r["command"]))))
                 except (cmds.CommandParseError, KeyError, TypeError):
                     continue
     return out + sorted(changes, key=lambda c: c[0])

@@ -198,6 +198,24 @@ def test_trajectory_error_follows_the_failsafe_return_of_a_refused_command():
     assert out["error_m"]["mean"] == pytest.approx((1.0 + 1.0 + 0.5) / 3, abs=1e-3)
 
 
+def test_trajectory_error_takes_a_decision_from_when_and_where_the_node_judged_it():
+    """The secure demo, cycle 3: a take-off caption at 17.6 m, refused 13 s later at 25 m, held there.  Until the
+    judgement the vehicle flies the previous plan; the hold is at the judged position, not the caption's."""
+    recs = {0: [
+        {"type": "cycle", "t_vehicle": 0.0, "decision": "approved", "position": [0, 0, 0],
+         "judged_at": {"t_vehicle": 2.0, "position": [0, 0, 0]}, "plan_waypoints": [[0, 0, -25]],
+         "timings_ms": {"cycle": 2100}},
+        {"type": "cycle", "t_vehicle": 10.0, "decision": "refused", "refusal_reason": "wrong_flight_state",
+         "position": [0, 0, -17.6], "judged_at": {"t_vehicle": 23.0, "position": [0, 0, -25]},
+         "timings_ms": {"cycle": 13100}},
+    ]}
+    samples = [_sample(1.0, [[0, 0, 0]]), _sample(12.0, [[0.5, 0, -20]]), _sample(23.05, [[0, 0.2, -25]])]
+    out = trajectory_metrics(recs, samples)
+    assert out["error_m"]["n"] == 2  # before the first judgement no plan is in force
+    assert out["error_m"]["max"] == pytest.approx(0.5)  # climbing on the take-off plan, 0.5 m off it
+    assert out["error_m"]["mean"] == pytest.approx((0.5 + 0.2) / 2)
+
+
 def test_formation_error_compares_pair_distances_with_the_formation_in_force():
     from types import SimpleNamespace
 
