@@ -8,7 +8,7 @@ to stop at an end token, how many tokens were generated.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
@@ -18,6 +18,7 @@ from parties.programs import ProgramError
 from parties.weights import Manifest, PartyShares, load_party_shares, party_weights
 from protocol.party import Party
 from protocol.ring import RING_DTYPE
+from protocol.ring_matmul import RightLimbCache
 from protocol.shares import AShare, cat
 
 PROGRAM = "gpt2.generate"
@@ -33,6 +34,8 @@ class LoadedModel:
     manifest: Manifest
     shares: PartyShares
     shape: GPT2Shape
+    limb_cache: RightLimbCache = field(default_factory=RightLimbCache, repr=False)
+    """The weight matrices' limbs (protocol.ring_matmul), made in the first batch and kept with the shares."""
 
     @classmethod
     def load(cls, share_dir: Path, party: int, expected_hash: str | None) -> LoadedModel:
@@ -79,7 +82,7 @@ def run_batched(ctx: Party, model: LoadedModel, prompts: list[AShare], params: d
             zeros = torch.zeros((1, pad, p.shape[2]), dtype=RING_DTYPE)
             p = cat([AShare(ctx, zeros, zeros.clone(), p.frac), p], dim=1)
         padded.append(p)
-    secure = SecureGPT2(ctx, model.shape, party_weights(ctx, model.shares))
+    secure = SecureGPT2(ctx, model.shape, party_weights(ctx, model.shares), limb_cache=model.limb_cache)
     eos = params.get("eos_id")
     tokens = secure.generate(cat(padded, dim=0), [p.shape[1] for p in prompts], params["max_new_tokens"],
                              eos_id=eos, stop_at_eos=eos is not None)

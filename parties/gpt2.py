@@ -23,6 +23,7 @@ from protocol import approx, arith, compare, io, nonlinear
 from protocol.errors import ProtocolError
 from protocol.party import Party
 from protocol.ring import FRAC_BITS, RING_DTYPE, encode
+from protocol.ring_matmul import RightLimbCache, additive_matmul, ring_matmul
 from protocol.shares import AShare, cat
 
 Weight = AShare | torch.Tensor
@@ -93,11 +94,11 @@ def _residual_projection(x: AShare, inp: AShare, w: Weight, b: Weight | None) ->
         return out, None
     party = inp.party
     if isinstance(w, AShare):
-        z = arith.ring_matmul(inp.a, w.component_sum()) + arith.ring_matmul(inp.b, w.a)
+        z = additive_matmul(inp, w)
         w_frac = w.frac
     else:
         w_frac = FRAC_BITS
-        z = arith.ring_matmul(inp.a, encode(w.to(torch.float64), w_frac))
+        z = ring_matmul(inp.a, encode(w.to(torch.float64), w_frac))
     rest = x if b is None else x + (b if isinstance(b, AShare) else b.to(torch.float64))
     if rest.frac != inp.frac:
         raise ProtocolError("the residual and the projection's input must share a fixed-point scale")
@@ -106,6 +107,13 @@ def _residual_projection(x: AShare, inp: AShare, w: Weight, b: Weight | None) ->
         proj, mean = arith.truncate_many(party, [(z, inp.frac + w_frac, inp.frac),
                                                  (total, inp.frac + w_frac + n.bit_length() - 1, inp.frac)])
     return rest + proj, mean
+
+
+RIGHT_OPERANDS = ("attn.c_attn.weight", "attn.c_proj.weight", "mlp.c_fc.weight", "mlp.c_proj.weight",
+                  "transformer.wte.weight")
+"""The weights used as a matmul's right operand (the embedding's one-hot @ wte included), whose limbs are cached."""
+HEAD_T = "lm_head.weight^T"
+"""The limb cache's name for the transposed LM head (wte's, when tied)."""
 
 
 @dataclass
@@ -124,7 +132,17 @@ class SecureGPT2:
     step_process_cpu: list[tuple[str, float]] = field(default_factory=list, repr=False)
     """(phase, CPU seconds of the whole process: all threads, incl. the transport's) per entry of `timings`;
     a party's own figure when it runs in a process of its own."""
+    limb_cache: RightLimbCache | None = field(default=None, repr=False)
+    """Limbs of the weight matrices as matmul right operands (protocol.ring_matmul); a daemon passes its
+    model's, which outlives the session, so they are made once per daemon; None: this object's own."""
     _wte_t: Weight | None = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.limb_cache is None:
+            self.limb_cache = RightLimbCache()
+        for name, w in self.weights.items():
+            if isinstance(w, AShare) and name.endswith(RIGHT_OPERANDS):
+                self.limb_cache.attach(name, w)
 
     def w(self, name: str) -> Weight:
         try:
@@ -212,7 +230,11 @@ class SecureGPT2:
         `mean`: h's mean over the last axis if the caller has it (blocks_with_mean)."""
         if self._wte_t is None:
             head = self.weights.get("lm_head.weight", self.w("transformer.wte.weight"))
-            self._wte_t = head.T if isinstance(head, AShare) else head.T.contiguous().to(torch.float64)
+            if isinstance(head, AShare):
+                assert self.limb_cache is not None
+                self._wte_t = self.limb_cache.attach(HEAD_T, head.T)
+            else:
+                self._wte_t = head.T.contiguous().to(torch.float64)
         with self.party.label("lm_head"):
             return self._ln_linear(h, mean, "transformer.ln_f", self._wte_t, None)
 

@@ -26,6 +26,7 @@ import torch
 from protocol.errors import ShareError
 from protocol.party import Party
 from protocol.ring import FRAC_BITS, RING_DTYPE, TRUNC_SAFE_BITS, encode
+from protocol.ring_matmul import additive_matmul, ring_matmul
 from protocol.shares import AShare, broadcasts
 
 _LOW63 = (1 << 63) - 1
@@ -287,78 +288,16 @@ def mul(x: AShare, y: AShare, out_frac: int | None = None) -> AShare:
 def matmul(x: AShare, y: AShare, out_frac: int | None = None) -> AShare:
     """Batched matrix product (torch.matmul broadcasting rules), truncated like mul.
 
-    Local work per party: two int64 matmuls, x_i @ (y_i + y_(i+1)) + x_(i+1) @ y_i
-    (concatenating into one matmul of doubled inner size was slower here: the copy
-    of the right operand costs more than the second kernel launch saves).
+    Local work per party: two ring products, x_i @ (y_i + y_(i+1)) + x_(i+1) @ y_i
+    (protocol.ring_matmul.additive_matmul; with a weight's cached limbs when it has them).
     """
     if x.party is not y.party:
         raise ShareError("shares belong to different parties or sessions")
     if x.dim() < 2 or y.dim() < 2 or x.shape[-1] != y.shape[-2]:
         raise ShareError(f"cannot matmul shapes {tuple(x.shape)} and {tuple(y.shape)}")
     with x.party.label("matmul"):
-        z = ring_matmul(x.a, y.component_sum())
-        z += ring_matmul(x.b, y.a)
+        z = additive_matmul(x, y)
         return _finish_product(x.party, z, x.frac + y.frac, _default_out_frac(x, y, out_frac))
-
-
-LIMB_BITS = 16
-"""ring_matmul splits int64 operands into four 16-bit limbs held in float64: a limb product is
-below 2^32, so a sum of up to 2^20 of them is exact in float64's 53-bit mantissa."""
-_LIMB_MASK = (1 << LIMB_BITS) - 1
-_N_LIMBS = 64 // LIMB_BITS
-_MAX_LIMB_INNER = 1 << (53 - 2 * LIMB_BITS - 2)  # (s + 1) * K terms per sum, s + 1 <= 4
-
-LIMB_CHUNK_ELEMENTS = 1 << 22
-"""ring_matmul takes a 2-D right operand larger than this many elements in column slices: its float64 limbs
-(4 x 8 bytes per element, held twice while stacked) would otherwise add ~64 bytes per weight element at once,
-2.5 GB for GPT-2 base's 768 x 50257 LM head; a slice of 2^22 elements keeps that to 256 MiB."""
-
-LIMB_MATMUL_MIN_ROWS = 8
-LIMB_MATMUL_MIN_MACS = 1 << 20
-"""Below 8 output rows (e.g. one decode position) or 2^20 multiply-adds torch's int64 kernel is
-faster (the limb products are memory-bound or overhead-bound there); above, the limbs are 2-3x
-faster on this CPU (60 x 256 @ 256 x 768: 28 ms int64, ~10 ms in limbs, unloaded)."""
-
-
-def _limbs(t: torch.Tensor) -> list[torch.Tensor]:
-    return [((t >> (LIMB_BITS * i)) & _LIMB_MASK).to(torch.float64) for i in range(_N_LIMBS)]
-
-
-def ring_matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """a @ b mod 2^64 (int64, torch.matmul broadcasting), exactly.
-
-    With enough rows, as float64 BLAS products of 16-bit limbs: the product mod 2^64 is
-    sum over s < 4 of 2^(16 s) sum_(i + j = s) A_i B_j, and each shift's inner sum is one
-    matmul [A_0 .. A_s] @ [B_s; ..; B_0] (a slice of the reversed stack of B's limbs),
-    10 limb products in 4 calls, every partial sum an integer below 2^53.
-    """
-    k = a.shape[-1]
-    rows = a.numel() // max(k, 1)
-    if a.dim() < 2 or b.dim() < 2 or rows < LIMB_MATMUL_MIN_ROWS or k * _N_LIMBS > _MAX_LIMB_INNER \
-            or rows * k * b.shape[-1] < LIMB_MATMUL_MIN_MACS:
-        return a @ b
-    n = b.shape[-1]
-    al = _limbs(a)
-    if b.dim() == 2 and k * n > LIMB_CHUNK_ELEMENTS:  # a large weight: its limb copies a slice at a time
-        step = max(1, LIMB_CHUNK_ELEMENTS // k)
-        out = torch.empty((*a.shape[:-1], n), dtype=RING_DTYPE)
-        for j in range(0, n, step):
-            out[..., j:j + step] = _limb_matmul(al, b[:, j:j + step])
-        return out
-    return _limb_matmul(al, b)
-
-
-def _limb_matmul(al: list[torch.Tensor], b: torch.Tensor) -> torch.Tensor:
-    """The limb products of `ring_matmul` for a's limbs `al` and b."""
-    k = al[0].shape[-1]
-    b_rev = torch.cat(_limbs(b)[::-1], dim=-2)  # [B_3; B_2; B_1; B_0]
-    out: torch.Tensor | None = None
-    for shift in range(_N_LIMBS):
-        part = torch.cat(al[: shift + 1], dim=-1) @ b_rev[..., (_N_LIMBS - 1 - shift) * k :, :]
-        term = part.to(RING_DTYPE) << (LIMB_BITS * shift)
-        out = term if out is None else out + term
-    assert out is not None
-    return out
 
 
 def _encode_public(value, frac: int) -> torch.Tensor:

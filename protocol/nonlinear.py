@@ -12,11 +12,12 @@ import math
 import torch
 
 from protocol import approx
-from protocol.arith import mul, mul_many, mul_public, product_additive, ring_matmul, truncate, truncate_many
+from protocol.arith import mul, mul_many, mul_public, product_additive, truncate, truncate_many
 from protocol.boolean import b2a, bit_mul, msb
 from protocol.compare import maximum
 from protocol.parallel import run_parallel
 from protocol.ring import FRAC_BITS, RING_DTYPE, encode
+from protocol.ring_matmul import additive_matmul, ring_matmul
 from protocol.shares import AShare, BShare, cat, stack
 
 GELU_COEF_FRAC = 30
@@ -357,7 +358,7 @@ def _softmax_parts(x: AShare, mask: torch.Tensor | None, temperature: float,
         one_minus = _additive_plus_public(party, -product_additive(m, y), 1 << (2 * nf))  # 1 - m y0 at 2 nf bits
         terms = [(one_minus, 2 * nf, nf)]
         if v is not None:
-            esv_z = ring_matmul(es.a, v.component_sum()) + ring_matmul(es.b, v.a)
+            esv_z = additive_matmul(es, v)
             terms.append((esv_z, es.frac + v.frac, ATTENTION_CONTEXT_FRAC))
         out = truncate_many(party, terms)
         err = out[0]
@@ -445,7 +446,7 @@ def _product_additive_matmul(party, u: AShare | torch.Tensor, w: AShare | torch.
     """This party's 3-of-3 additive part of u @ w (frac: the sum of both), for shared or public u and w
     (a public one encoded at FRAC_BITS); local."""
     if isinstance(u, AShare) and isinstance(w, AShare):
-        return ring_matmul(u.a, w.component_sum()) + ring_matmul(u.b, w.a)
+        return additive_matmul(u, w)
     if isinstance(u, AShare):
         return ring_matmul(u.a, encode(w.to(torch.float64), FRAC_BITS))
     u_ring = encode(u.to(torch.float64), FRAC_BITS)

@@ -127,7 +127,7 @@ class _Share:
 class AShare(_Share):
     """An arithmetic replicated share of an int64 tensor (mod 2^64)."""
 
-    __slots__ = ("frac", "_component_sum")
+    __slots__ = ("frac", "_component_sum", "right_limbs")
 
     def __init__(self, party: Party, a: torch.Tensor, b: torch.Tensor, frac: int = FRAC_BITS) -> None:
         if a.dtype != RING_DTYPE:
@@ -135,6 +135,9 @@ class AShare(_Share):
         super().__init__(party, a, b)
         self.frac = frac
         self._component_sum: torch.Tensor | None = None
+        # (limbs of component_sum(), limbs of a) for this exact share as a matmul's right operand, when a
+        # protocol.ring_matmul.RightLimbCache attached them (a weight share); None otherwise.
+        self.right_limbs = None
 
     def component_sum(self) -> torch.Tensor:
         """a + b, computed once per share object (shares are never mutated): a weight

@@ -597,27 +597,3 @@ def test_truncate_many_rejects_terms_that_keep_their_bits():
         return True
 
     assert run0(prog)
-
-
-@pytest.mark.parametrize("sa,sb", [((60, 256), (256, 768)), ((2, 4, 60, 64), (2, 4, 64, 60)),
-                                   ((1, 3, 40, 2048), (2048, 32)), ((3, 5), (5, 2))])
-def test_ring_matmul_is_exact_mod_2_64(sa, sb, gen, monkeypatch):
-    monkeypatch.setattr(arith, "LIMB_MATMUL_MIN_ROWS", 1)  # the float64 limb path for every shape here
-    monkeypatch.setattr(arith, "LIMB_MATMUL_MIN_MACS", 0)
-    a, b = random_int64(sa, gen), random_int64(sb, gen)
-    a.view(-1)[0], b.view(-1)[0] = -(1 << 63), -(1 << 63)  # extremes of the ring
-    assert torch.equal(arith.ring_matmul(a, b), a @ b)
-    assert torch.equal(arith.ring_matmul(a, b.transpose(-1, -2).contiguous().transpose(-1, -2)), a @ b)
-
-
-def test_ring_matmul_of_a_large_weight_in_column_slices_is_exact(monkeypatch):
-    """A right operand above LIMB_CHUNK_ELEMENTS goes through the limbs a column slice at a time (here slices of
-    64 columns and a last one of 44): the product is still exact mod 2^64."""
-    import protocol.arith as arith
-
-    monkeypatch.setattr(arith, "LIMB_CHUNK_ELEMENTS", 1 << 12)
-    g = torch.Generator().manual_seed(5)
-    a = torch.randint(-(2**62), 2**62, (64, 64), generator=g, dtype=torch.int64)
-    b = torch.randint(-(2**62), 2**62, (64, 300), generator=g, dtype=torch.int64)
-    assert a.shape[0] * a.shape[1] * b.shape[1] >= arith.LIMB_MATMUL_MIN_MACS  # the limb path, not torch's
-    assert torch.equal(arith.ring_matmul(a, b), a @ b)

@@ -246,6 +246,36 @@ def test_kv_cache_matches_full_recompute():
     assert torch.equal(cached, torch.stack(hf_toks))
 
 
+def test_weight_limbs_are_made_once_per_model_and_give_hf_tokens():
+    """With the daemon's model-wide limb cache, every matrix used as a right operand (and the transposed head)
+    brings its limbs into a second session's SecureGPT2 without making them again, and the tokens are HF's."""
+    from parties.gpt2 import HEAD_T, RIGHT_OPERANDS
+
+    model = hf_model(*SMALL, seed=3, initializer_range=WIDE_INIT)
+    vocab, steps, total = SMALL[3], 4, 9
+    gen = torch.Generator().manual_seed(5)
+    prompts, hf_toks = safe_prompts(model, 2, [total, 5], steps, vocab, gen)
+    lengths = [len(p) for p in prompts]
+    padded = left_pad(prompts, total, vocab, gen)
+
+    def body(m, x):
+        cache = m.limb_cache
+        first = m.generate(x, lengths, steps)
+        made = cache.nbytes
+        again = SecureGPT2(m.party, m.shape, {k: AShare(m.party, w.a, w.b, w.frac) for k, w in m.weights.items()},
+                           limb_cache=cache)
+        second = again.generate(x, lengths, steps)
+        with_limbs = sorted(k for k, w in again.weights.items() if w.right_limbs is not None)
+        return (reveal_ids(first), reveal_ids(second), made, cache.nbytes, with_limbs,
+                again._wte_t.right_limbs is not None, cache._entries[HEAD_T][1] is again._wte_t.right_limbs)
+
+    first, second, made, after, with_limbs, head_has, head_same = secure(model, padded, body)  # own cache each
+    assert with_limbs == sorted(k for k in weights_of(model) if k.endswith(RIGHT_OPERANDS))
+    assert len(with_limbs) == 4 * SMALL[0] + 1
+    assert head_has and head_same and made == after > 0
+    assert torch.equal(first, torch.stack(hf_toks)) and torch.equal(second, first)
+
+
 # -- 4. public weights --------------------------------------------------------------
 def test_public_weights_match_hf():
     model = hf_model(*SMALL, seed=5, initializer_range=WIDE_INIT)
