@@ -21,7 +21,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from protocol.netns import PROFILES, ComposeNetns, NetnsUnavailable, check_permitted
+from protocol.netns import PROFILES, ComposeNetns
+from tests.netns_harness import require_netns, running_topology
 
 VOCAB = 128
 NEW_TOKENS = 4
@@ -72,10 +73,7 @@ def _plaintext(model_dir: Path, ids: list[int], new_tokens: int) -> tuple[list[i
 
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory):
-    try:
-        check_permitted()
-    except NetnsUnavailable as exc:
-        pytest.skip(f"network namespaces are not permitted here: {exc}")
+    require_netns()
     root = tmp_path_factory.mktemp("netns")
     model = _tiny_model(root / "model")
     expected = {}
@@ -83,12 +81,8 @@ def cluster(tmp_path_factory):
         tokens, margins = _plaintext(model, ids, NEW_TOKENS)
         assert min(margins) >= MIN_MARGIN, f"prompt of {uav} has a near tie: {margins}"
         expected[uav] = tokens
-    h = ComposeNetns(root / "run", uavs=2, profile="lan", model_dir=model, op_timeout_s=OP_TIMEOUT_S)
-    h.start()
-    try:
+    with running_topology(root / "run", uavs=2, profile="lan", model_dir=model, op_timeout_s=OP_TIMEOUT_S) as h:
         yield h, expected
-    finally:
-        h.close()
 
 
 def _generate_all(h: ComposeNetns, new_tokens: int = NEW_TOKENS) -> dict[str, dict]:
@@ -160,10 +154,7 @@ def test_bench_gpt2_netem_times_generation_per_profile(tmp_path):
     import subprocess
     import sys
 
-    try:
-        check_permitted()
-    except NetnsUnavailable as exc:
-        pytest.skip(f"network namespaces are not permitted here: {exc}")
+    require_netns()
     out = tmp_path / "netem.json"
     run = subprocess.run([str(Path(sys.executable).parent / "privswarm"), "bench", "gpt2", "--config", "tiny",
                           "--netem", "lan", "--prompt", "4", "--new-tokens", "2", "--json", str(out)],

@@ -19,8 +19,8 @@ from __future__ import annotations
 
 import pytest
 
-from protocol.netns import ComposeNetns, NetnsUnavailable, check_permitted
 from scenarios.netns_mission import MIN_PROGRESS_M, fly_until_commands_flown, read_all
+from tests.netns_harness import require_netns, running_topology
 
 UAVS = 2
 MISSION_TIMEOUT_S = 420.0
@@ -30,18 +30,12 @@ MISSION_TIMEOUT_S = 420.0
 
 @pytest.fixture(scope="module")
 def mission(tmp_path_factory):
-    try:
-        check_permitted()
-    except NetnsUnavailable as exc:
-        pytest.skip(f"network namespaces are not permitted here: {exc}")
-    h = ComposeNetns(tmp_path_factory.mktemp("netns-mission") / "run", uavs=UAVS, profile="lan", mission=True)
-    h.start()
-    try:
+    require_netns()
+    with running_topology(tmp_path_factory.mktemp("netns-mission") / "run", uavs=UAVS, profile="lan",
+                          mission=True) as h:
         watch = fly_until_commands_flown(h, MISSION_TIMEOUT_S)
         h.stop_mission()
         yield h, read_all(h, watch)
-    finally:
-        h.close()
 
 
 def test_the_mission_runs_the_compose_services_own_commands(mission):
