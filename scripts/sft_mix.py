@@ -19,6 +19,12 @@ writes them, so a stage can be rerun from the same generator output:
   seed3     seed 3's train split (`privswarm dataset generate --seed 3 --n 120000 --heldout 0`; no earlier
             stage saw seed 3) without seed 0's val/test/heldout captions, at the natural mix of kinds,
             shuffled with random.Random("privswarm-sft8")
+  lowvis    seed 4's train split (`--seed 4 --n 120000 --heldout 0`) without seed 0's val/test/heldout captions:
+            every row whose visibility is low (below the expert's LOW_VISIBILITY_PCT, where the model must
+            compare the ground speed with its band's limit: the stage-7 model's exact match there was 77.8 %
+            when the speed is above it and 87.0 % when not, against 93.3 % elsewhere, and 131 of its 282 test
+            errors were such rows), and each other row with probability LOWVIS_OTHER_KEEP; shuffled with
+            random.Random("privswarm-sft9")
 
 Each mix is written as DIR/train.jsonl plus seed 0's val.jsonl (early stopping on the same rows every stage).
 
@@ -43,6 +49,7 @@ WEIGHT_FLOOR = 0.35  # keep probability of a kind the previous model never got w
 WEIGHT_GAIN = 5.0  # per unit of error rate: kinds at <= 87 % exact match are always kept
 SEED2_FLOOR = 0.5  # stage 6: stage 4's weighting cost Hold 4.5 points until stage 5 restored it; keep more
 SEED2_GAIN = 3.0  # per unit of error rate: kinds at <= 83.3 % exact match are always kept
+LOWVIS_OTHER_KEEP = 0.25  # stage 9: rows at good visibility, kept so the rules there are not forgotten
 
 
 def _rows(path: Path) -> list[dict]:
@@ -105,23 +112,37 @@ def seed3_natural(seed0: Path, seed3: Path) -> list[dict]:
     return rows
 
 
+def seed4_low_visibility(seed0: Path, seed4: Path) -> list[dict]:
+    from scenarios.expert import LOW_VISIBILITY_PCT
+
+    held = _held_out(seed0)
+    rng = random.Random("privswarm-sft9")
+    rows = [r for r in _rows(seed4 / "train.jsonl") if r["caption"] not in held
+            and (r["state"]["visibility_pct"] < LOW_VISIBILITY_PCT or rng.random() < LOWVIS_OTHER_KEEP)]
+    rng.shuffle(rows)
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seed0", type=Path, required=True, help="privswarm dataset generate --seed 0 output")
     ap.add_argument("--seed1", type=Path, help="privswarm dataset generate --seed 1 --n 120000 output")
     ap.add_argument("--seed2", type=Path, help="privswarm dataset generate --seed 2 --n 60000 --heldout 0 output")
     ap.add_argument("--seed3", type=Path, help="privswarm dataset generate --seed 3 --n 120000 --heldout 0 output")
+    ap.add_argument("--seed4", type=Path, help="privswarm dataset generate --seed 4 --n 120000 --heldout 0 output")
     ap.add_argument("--eval", type=Path, help="the previous default's eval-mpc.json (weighted, fresh, seed2)")
-    ap.add_argument("--mix", choices=("weighted", "fresh", "seed2", "seed3"), required=True)
+    ap.add_argument("--mix", choices=("weighted", "fresh", "seed2", "seed3", "lowvis"), required=True)
     ap.add_argument("--out", type=Path, required=True)
     a = ap.parse_args()
-    source = {"seed2": "seed2", "seed3": "seed3"}.get(a.mix, "seed1")
+    source = {"seed2": "seed2", "seed3": "seed3", "lowvis": "seed4"}.get(a.mix, "seed1")
     if getattr(a, source) is None:
         ap.error(f"--mix {a.mix} needs --{source}")
-    if a.eval is None and a.mix != "seed3":
+    if a.eval is None and a.mix not in ("seed3", "lowvis"):
         ap.error(f"--mix {a.mix} needs --eval")
     if a.mix == "seed3":
         rows = seed3_natural(a.seed0, a.seed3)
+    elif a.mix == "lowvis":
+        rows = seed4_low_visibility(a.seed0, a.seed4)
     elif a.mix == "seed2":
         rows = seed2_weighted(a.seed0, a.seed2, a.eval)
     else:
