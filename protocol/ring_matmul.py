@@ -39,9 +39,12 @@ the right operand's limbs must be made for the call (their conversion costs more
 above, the limbs are 2-5x faster on this CPU (280 x 1024 @ 1024 x 256: 328 ms int64, 63 ms in limbs, measured
 beside a running demo)."""
 
-PREPARED_MIN_ROWS = 2
-"""With the right operand's limbs made beforehand, the limb products win from 2 rows up (4 x 256 @ 256 x 768:
-4.4 ms int64, 2.7 ms; 8 rows 6.8 vs 2.3 ms; one row is a draw: 1.1 vs 0.8 ms, 3.8 vs 5.2 ms at 2048 x 256)."""
+PREPARED_MIN_ROWS = LIMB_MATMUL_MIN_ROWS
+"""Even with the right operand's limbs made beforehand, few rows stay on torch's int64 kernel: the limb products
+read 6 float64 copies of the matrix where int64 reads one, and three parties on two cores share the memory
+bandwidth.  Alone in one process, 4 x 256 @ 256 x 768 took 4.4 ms in int64 and 2.7 ms from cached limbs; but in the
+secure urban-4 demo, with cached limbs from 2 rows up, a 4-request decode of 4,639 rounds took 7.9-9.3 s where
+int64 took 6.9-7.4 s."""
 
 RIGHT_LIMB_CACHE_BYTES = 1 << 30
 """Per party: the shipped 4 x 256 model's matrices (c_attn, both c_proj, c_fc per layer, the embedding and

@@ -50,7 +50,8 @@ def test_a_large_weight_in_column_slices_is_exact(monkeypatch):
 
 @pytest.mark.parametrize("rows", [1, 2, 4, 9])
 @pytest.mark.parametrize("k,n", [(256, 96), (1024, 32), (5, 7)])
-def test_prepared_right_limbs_give_the_exact_product(rows, k, n, gen):
+def test_prepared_right_limbs_give_the_exact_product(rows, k, n, gen, monkeypatch):
+    monkeypatch.setattr(rm, "PREPARED_MIN_ROWS", 1)  # the prepared limbs for every row count here
     a, b = random_int64((3, rows, k), gen), random_int64((k, n), gen)
     b[0, 0] = -(1 << 63)
     assert torch.equal(rm.ring_matmul(a, b, rm.right_limbs(b)), a @ b)
