@@ -195,6 +195,16 @@ def _box_dist(p: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
     return float(np.linalg.norm(np.maximum(0.0, np.maximum(lo - p, p - hi))))
 
 
+def _in_force(record: dict) -> tuple[float, Any]:
+    """(vehicle time, position) from which a cycle's decision is in force.
+
+    A decision takes effect when the node judged it, from where the vehicle was then (uav_node/node.py records
+    both as judged_at); until then the vehicle flies the previous plan.  A failsafe taken on the cycle's own
+    state (lost link) has no later judgement: its caption time and position."""
+    judged = record.get("judged_at") or {}
+    return judged.get("t_vehicle", record["t_vehicle"]), judged.get("position", record.get("position"))
+
+
 def trajectory_metrics(records_by_uav: dict[int, list[dict]], samples: list[dict]) -> dict:
     """Trajectory error against the approved plans (see the module docstring)."""
     errors: list[float] = []
@@ -204,12 +214,7 @@ def trajectory_metrics(records_by_uav: dict[int, list[dict]], samples: list[dict
         for r in recs:
             if r.get("type") != "cycle" or r.get("t_vehicle") is None:
                 continue
-            # A decision takes effect when the node judged it, from where the vehicle was then (uav_node/node.py
-            # records both as judged_at); until then the vehicle flies the previous plan.  A failsafe taken on
-            # the cycle's own state (lost link) has no later judgement: its caption time and position.
-            judged = r.get("judged_at") or {}
-            t = judged.get("t_vehicle", r["t_vehicle"])
-            pos = judged.get("position", r.get("position"))
+            t, pos = _in_force(r)
             if r.get("plan_waypoints"):  # an approved command, or a failsafe return the node flew on its own
                 plans.append((t, np.array([pos] + r["plan_waypoints"], dtype=float)))
             elif r.get("landed") or r.get("kept"):  # on the ground, or a failsafe return already under way
@@ -258,7 +263,7 @@ def formation_timeline(records_by_uav: dict[int, list[dict]], initial) -> list[t
         for r in recs:
             if r.get("type") == "cycle" and r.get("decision") == "approved" and r.get("command_kind") == "formation":
                 try:
-                    t = (r.get("judged_at") or {}).get("t_vehicle", r["t_vehicle"])  # in force once judged
+                    t, _ = _in_force(r)
                     changes.append((t, FormationLayout.of(cmds.parse(r["command"]))))
                 except (cmds.CommandParseError, KeyError, TypeError):
                     continue
