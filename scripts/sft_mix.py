@@ -25,6 +25,19 @@ writes them, so a stage can be rerun from the same generator output:
             when the speed is above it and 87.0 % when not, against 93.3 % elsewhere, and 131 of its 282 test
             errors were such rows), and each other row with probability LOWVIS_OTHER_KEEP; shuffled with
             random.Random("privswarm-sft9")
+  rules     seed 5's train split (`--seed 5 --n 120000 --heldout 0`) without seed 0's val/test/heldout captions,
+            each row kept with probability min(1, RULES_FLOOR + RULES_GAIN * (1 - STAGE8_RULE_EXACT[rule])), the
+            rule being the expert's (`scenarios.expert.decide`) and STAGE8_RULE_EXACT the stage-8 model's exact
+            match per rule on seed 0's test split; every row below LOW_VISIBILITY_PCT is kept with at least
+            RULES_LOWVIS_KEEP (48 of stage 8's 255 test errors are low-visibility rows where rule 8 does not
+            apply); shuffled with random.Random("privswarm-sft10")
+  speedband seed 5's and seed 6's train splits (`--seed 6 --n 120000 --heldout 0` too) without seed 0's
+            val/test/heldout captions, for the comparison of the ground speed with the visibility band's limit:
+            every low-visibility row at or below its band's limit (another rule decides it), twice over when the
+            phase is returning (there the generator's states are above the limit 10 times as often, and the
+            stage-9 model answered Reduce speed to every such return caption it was probed with), each
+            low-visibility row above the limit with probability SPEEDBAND_ABOVE_KEEP and each other row with
+            probability SPEEDBAND_OTHER_KEEP; shuffled with random.Random("privswarm-sft11")
 
 Each mix is written as DIR/train.jsonl plus seed 0's val.jsonl (early stopping on the same rows every stage).
 
@@ -49,7 +62,21 @@ WEIGHT_FLOOR = 0.35  # keep probability of a kind the previous model never got w
 WEIGHT_GAIN = 5.0  # per unit of error rate: kinds at <= 87 % exact match are always kept
 SEED2_FLOOR = 0.5  # stage 6: stage 4's weighting cost Hold 4.5 points until stage 5 restored it; keep more
 SEED2_GAIN = 3.0  # per unit of error rate: kinds at <= 83.3 % exact match are always kept
-LOWVIS_OTHER_KEEP = 0.25  # stage 9: rows at good visibility, kept so the rules there are not forgotten
+LOWVIS_OTHER_KEEP = 0.25  # stage 8: rows at good visibility, kept so the rules there are not forgotten
+
+# Stage 8 (the default before the rules mix) on seed 0's test split (n = 3000), exact match per expert rule:
+# measured with command_model.generate (MPC-aware functions), rule from scenarios.expert.decide on each row's state.
+STAGE8_RULE_EXACT = {
+    "takeoff": 1.000, "at_home": 1.000, "hold": 0.996, "move": 0.991, "reroute": 0.983, "orbit": 0.968,
+    "formation": 0.966, "inspect": 0.946, "climb": 0.904, "low_battery": 0.898, "critical_battery": 0.818,
+    "mission_end": 0.808, "slow": 0.805, "detour": 0.797, "stand_down": 0.761, "lost_link": 0.569,
+}
+RULES_FLOOR = 0.15  # keep probability of a rule stage 8 never got wrong: enough rows that it is not forgotten
+RULES_GAIN = 5.0  # per unit of error rate: rules at <= 83 % exact match are always kept
+RULES_LOWVIS_KEEP = 0.6  # low-visibility rows whichever rule decides them (see the rules mix above)
+
+SPEEDBAND_ABOVE_KEEP = 0.5  # speedband: the other side of the comparison, so Reduce speed is not forgotten
+SPEEDBAND_OTHER_KEEP = 0.08  # speedband: rows at good visibility, so the rules there are not forgotten
 
 
 def _rows(path: Path) -> list[dict]:
@@ -123,6 +150,48 @@ def seed4_low_visibility(seed0: Path, seed4: Path) -> list[dict]:
     return rows
 
 
+def seed5_rules(seed0: Path, seed5: Path) -> list[dict]:
+    from scenarios.expert import LOW_VISIBILITY_PCT, decide
+    from scenarios.mission_state import MissionState
+
+    held = _held_out(seed0)
+    rng = random.Random("privswarm-sft10")
+    keep = []
+    for r in _rows(seed5 / "train.jsonl"):
+        if r["caption"] in held:
+            continue
+        rule = decide(MissionState.model_validate(r["state"])).rule
+        p = min(1.0, RULES_FLOOR + RULES_GAIN * (1.0 - STAGE8_RULE_EXACT[rule]))
+        if r["state"]["visibility_pct"] < LOW_VISIBILITY_PCT:
+            p = max(p, RULES_LOWVIS_KEEP)
+        if rng.random() < p:
+            keep.append(r)
+    rng.shuffle(keep)
+    return keep
+
+
+def speed_band(seed0: Path, seed5: Path, seed6: Path) -> list[dict]:
+    from scenarios.expert import visibility_speed_limit
+
+    held = _held_out(seed0)
+    rng = random.Random("privswarm-sft11")
+    keep = []
+    for r in _rows(seed5 / "train.jsonl") + _rows(seed6 / "train.jsonl"):
+        if r["caption"] in held:
+            continue
+        st = r["state"]
+        limit = visibility_speed_limit(st["visibility_pct"])
+        if limit is None:
+            copies = int(rng.random() < SPEEDBAND_OTHER_KEEP)
+        elif st["ground_speed_ms"] > limit:
+            copies = int(rng.random() < SPEEDBAND_ABOVE_KEEP)
+        else:
+            copies = 2 if st["phase"] == "returning" else 1
+        keep.extend([r] * copies)
+    rng.shuffle(keep)
+    return keep
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seed0", type=Path, required=True, help="privswarm dataset generate --seed 0 output")
@@ -130,19 +199,29 @@ def main() -> None:
     ap.add_argument("--seed2", type=Path, help="privswarm dataset generate --seed 2 --n 60000 --heldout 0 output")
     ap.add_argument("--seed3", type=Path, help="privswarm dataset generate --seed 3 --n 120000 --heldout 0 output")
     ap.add_argument("--seed4", type=Path, help="privswarm dataset generate --seed 4 --n 120000 --heldout 0 output")
+    ap.add_argument("--seed5", type=Path, help="privswarm dataset generate --seed 5 --n 120000 --heldout 0 output")
+    ap.add_argument("--seed6", type=Path, help="privswarm dataset generate --seed 6 --n 120000 --heldout 0 output")
     ap.add_argument("--eval", type=Path, help="the previous default's eval-mpc.json (weighted, fresh, seed2)")
-    ap.add_argument("--mix", choices=("weighted", "fresh", "seed2", "seed3", "lowvis"), required=True)
+    ap.add_argument("--mix", choices=("weighted", "fresh", "seed2", "seed3", "lowvis", "rules", "speedband"),
+                    required=True)
     ap.add_argument("--out", type=Path, required=True)
     a = ap.parse_args()
-    source = {"seed2": "seed2", "seed3": "seed3", "lowvis": "seed4"}.get(a.mix, "seed1")
+    sources = {"seed2": "seed2", "seed3": "seed3", "lowvis": "seed4", "rules": "seed5", "speedband": "seed6"}
+    source = sources.get(a.mix, "seed1")
     if getattr(a, source) is None:
         ap.error(f"--mix {a.mix} needs --{source}")
-    if a.eval is None and a.mix not in ("seed3", "lowvis"):
+    if a.eval is None and a.mix not in ("seed3", "lowvis", "rules", "speedband"):
         ap.error(f"--mix {a.mix} needs --eval")
     if a.mix == "seed3":
         rows = seed3_natural(a.seed0, a.seed3)
     elif a.mix == "lowvis":
         rows = seed4_low_visibility(a.seed0, a.seed4)
+    elif a.mix == "speedband":
+        if a.seed5 is None:
+            ap.error("--mix speedband needs --seed5 too")
+        rows = speed_band(a.seed0, a.seed5, a.seed6)
+    elif a.mix == "rules":
+        rows = seed5_rules(a.seed0, a.seed5)
     elif a.mix == "seed2":
         rows = seed2_weighted(a.seed0, a.seed2, a.eval)
     else:

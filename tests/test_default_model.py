@@ -15,13 +15,13 @@ from uav_node import commands as cl
 MAX_SHIPPED_MB = 20.0  # the bound on what the repository carries
 FRESH_SEED = 987  # not the dataset's seed 0: captions the model has not been trained on
 FRESH_SAMPLES = 120
-# A regression guard, not the target: the shipped model measures 91.5 % exact match on the 3000-caption test
-# split (dataset generator v3) and 94.2 % on these 120 fresh captions (the 95 % is not reached yet; see
-# its model card).  An untrained or swapped model scores about 0 %, so this still fails on a broken model or
-# tokenizer.
+# A regression guard, not the target: the shipped model measures 92.73 % exact match on the 3000-caption test
+# split (dataset generator v3) and 95.0 % on these 120 fresh captions (the 95 % on the test split is not
+# reached yet; see its model card).  An untrained or swapped model scores about 0 %, so this still fails on a
+# broken model or tokenizer.
 MIN_EXACT_MATCH = 0.75
 # The secure demo's formation-change caption with the local time right before the battery: the stage-5 model
-# answered Land for 6 of these 15 (it read the hour as the battery level); stages 7 and 8 answer all 15 right.
+# answered Land for 6 of these 15 (it read the hour as the battery level); stages 7 to 10 answer all 15 right.
 TIME_BEFORE_BATTERY = [
     f"formation change ordered, NFZ-1 active but off the route, local time {hour}:37, {battery}% battery, "
     "target formation wedge with 6 m spacing, heading 0.0\u00b0."
