@@ -34,8 +34,8 @@ writes them, so a stage can be rerun from the same generator output:
   speedband seed 5's and seed 6's train splits (`--seed 6 --n 120000 --heldout 0` too) without seed 0's
             val/test/heldout captions, for the comparison of the ground speed with the visibility band's limit:
             every low-visibility row at or below its band's limit (another rule decides it), twice over when the
-            phase is returning (there the generator's states are above the limit 10 times as often, and the
-            stage-9 model answered Reduce speed to every such return caption it was probed with), each
+            phase is returning (there the generator labels 10 times as many rows Reduce speed as Return to
+            home, and the stage-9 model answered Reduce speed to every such return caption it was probed with), each
             low-visibility row above the limit with probability SPEEDBAND_ABOVE_KEEP and each other row with
             probability SPEEDBAND_OTHER_KEEP; shuffled with random.Random("privswarm-sft11")
 
