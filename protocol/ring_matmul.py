@@ -137,12 +137,15 @@ class RightLimbCache:
     A party's model shares outlive its sessions, but each session wraps them in new AShare objects (and the
     LM head in a new transposed view): `attach` gives such a share the limbs made for the same components
     (same storage, shape and strides) the first time, so they are converted once per daemon, not per step.
+    An entry keeps the components it was made for alive: a freed tensor's address could otherwise be reused by
+    a new one (reloaded shares), which would then match the entry and get another tensor's limbs.
     """
 
     def __init__(self, max_bytes: int = RIGHT_LIMB_CACHE_BYTES) -> None:
         self.max_bytes = max_bytes
         self.nbytes = 0
-        self._entries: dict[str, tuple[tuple, tuple[RightLimbs, RightLimbs]]] = {}
+        # name -> (identity, the components it was taken from, their limbs)
+        self._entries: dict[str, tuple[tuple, tuple[torch.Tensor, torch.Tensor], tuple[RightLimbs, RightLimbs]]] = {}
 
     @staticmethod
     def _identity(w: AShare) -> tuple:
@@ -153,7 +156,7 @@ class RightLimbCache:
         ident = self._identity(w)
         entry = self._entries.get(name)
         if entry is not None and entry[0] == ident:
-            w.right_limbs = entry[1]
+            w.right_limbs = entry[2]
             return w
         if w.dim() != 2 or entry is not None:  # not a matrix, or another tensor under a known name: leave it
             return w
@@ -161,7 +164,7 @@ class RightLimbCache:
         if self.nbytes + size > self.max_bytes:
             return w
         limbs = (right_limbs(w.component_sum()), right_limbs(w.a))
-        self._entries[name] = (ident, limbs)
+        self._entries[name] = (ident, (w.a, w.b), limbs)
         self.nbytes += sum(x.nbytes for x in limbs)
         w.right_limbs = limbs
         return w

@@ -267,7 +267,7 @@ def test_weight_limbs_are_made_once_per_model_and_give_hf_tokens():
         second = again.generate(x, lengths, steps)
         with_limbs = sorted(k for k, w in again.weights.items() if w.right_limbs is not None)
         return (reveal_ids(first), reveal_ids(second), made, cache.nbytes, with_limbs,
-                again._wte_t.right_limbs is not None, cache._entries[HEAD_T][1] is again._wte_t.right_limbs)
+                again._wte_t.right_limbs is not None, cache._entries[HEAD_T][2] is again._wte_t.right_limbs)
 
     first, second, made, after, with_limbs, head_has, head_same = secure(model, padded, body)  # own cache each
     assert with_limbs == sorted(k for k in weights_of(model) if k.endswith(RIGHT_OPERANDS))
