@@ -78,6 +78,17 @@ RULES_LOWVIS_KEEP = 0.6  # low-visibility rows whichever rule decides them (see 
 SPEEDBAND_ABOVE_KEEP = 0.5  # speedband: the other side of the comparison, so Reduce speed is not forgotten
 SPEEDBAND_OTHER_KEEP = 0.08  # speedband: rows at good visibility, so the rules there are not forgotten
 
+# twins: how often a row of each expert rule is paired with its twin. The rules stage 10 (the mean of 9 and 9b)
+# got wrong most are the threshold comparisons (seed 0's test split: slow 79.7 %, lost link 64.6 %, stand down
+# 82.6 %, detour 85.3 %, climb 90.8 %, mission end 85.8 %, critical battery 92.6 %, low battery 91.5 %).
+TWIN_KEEP = {"slow": 0.35, "lost_link": 0.7, "stand_down": 0.7, "low_battery": 0.4, "critical_battery": 0.25,
+             "climb": 0.2, "detour": 0.25, "mission_end": 0.5}
+TWIN_DEFAULT_KEEP = 0.03  # any other rule: its row may still have a reading near a threshold worth flipping
+TWIN_OTHER_KEEP = 0.05  # rows without a twin, so the rules with no threshold are not forgotten
+# Readings to move first per source rule (its own comparison); the rest are tried after, in random order.
+TWIN_FIRST = {"slow": "ground_speed", "lost_link": "link", "stand_down": "battery", "low_battery": "battery",
+              "critical_battery": "battery", "climb": "roof", "detour": "roof", "mission_end": "ground_speed"}
+
 
 def _rows(path: Path) -> list[dict]:
     with open(path, encoding="utf-8") as f:
@@ -192,6 +203,56 @@ def speed_band(seed0: Path, seed5: Path, seed6: Path) -> list[dict]:
     return keep
 
 
+def _twin_row(row: dict, rng: random.Random) -> dict | None:
+    """`row`'s counterfactual twin as a dataset row, or None when no reading of its state has one."""
+    from scenarios.captions import TRAIN_FAMILIES, render_caption
+    from scenarios.counterfactual import FLIPS, twin
+    from scenarios.expert import decide
+    from scenarios.mission_state import MissionState
+    from uav_node.commands import render, to_json
+
+    state = MissionState.model_validate(row["state"])
+    rule = decide(state).rule
+    order = [f for f in FLIPS if f != TWIN_FIRST.get(rule)]
+    rng.shuffle(order)
+    if rule in TWIN_FIRST:
+        order.insert(0, TWIN_FIRST[rule])
+    fam = next(f for f in TRAIN_FAMILIES if f.name == row["style"])
+    for flip in order:
+        moved = twin(state, flip, rng)
+        if moved is None:
+            continue
+        caption = render_caption(moved, fam, rng, row["level"])
+        if not caption.within_budget:
+            continue
+        command = decide(moved).command
+        return {"id": f"t{row['id']}", "level": row["level"], "style": fam.name, "caption": caption.text,
+                "command": render(command), "command_json": to_json(command), "state": moved.model_dump(mode="json")}
+    return None
+
+
+def twins(seed0: Path, seed5: Path, seed6: Path) -> list[dict]:
+    from scenarios.expert import decide
+    from scenarios.mission_state import MissionState
+
+    held = _held_out(seed0)
+    rng = random.Random("privswarm-sft12")
+    keep = []
+    for r in _rows(seed5 / "train.jsonl") + _rows(seed6 / "train.jsonl"):
+        if r["caption"] in held:
+            continue
+        rule = decide(MissionState.model_validate(r["state"])).rule
+        if rng.random() < TWIN_KEEP.get(rule, TWIN_DEFAULT_KEEP):
+            t = _twin_row(r, rng)
+            if t is not None and t["caption"] not in held:
+                keep.extend([r, t])
+                continue
+        if rng.random() < TWIN_OTHER_KEEP:
+            keep.append(r)
+    rng.shuffle(keep)
+    return keep
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seed0", type=Path, required=True, help="privswarm dataset generate --seed 0 output")
@@ -202,24 +263,25 @@ def main() -> None:
     ap.add_argument("--seed5", type=Path, help="privswarm dataset generate --seed 5 --n 120000 --heldout 0 output")
     ap.add_argument("--seed6", type=Path, help="privswarm dataset generate --seed 6 --n 120000 --heldout 0 output")
     ap.add_argument("--eval", type=Path, help="the previous default's eval-mpc.json (weighted, fresh, seed2)")
-    ap.add_argument("--mix", choices=("weighted", "fresh", "seed2", "seed3", "lowvis", "rules", "speedband"),
-                    required=True)
+    ap.add_argument("--mix", choices=("weighted", "fresh", "seed2", "seed3", "lowvis", "rules", "speedband",
+                                      "twins"), required=True)
     ap.add_argument("--out", type=Path, required=True)
     a = ap.parse_args()
-    sources = {"seed2": "seed2", "seed3": "seed3", "lowvis": "seed4", "rules": "seed5", "speedband": "seed6"}
+    sources = {"seed2": "seed2", "seed3": "seed3", "lowvis": "seed4", "rules": "seed5", "speedband": "seed6",
+               "twins": "seed6"}
     source = sources.get(a.mix, "seed1")
     if getattr(a, source) is None:
         ap.error(f"--mix {a.mix} needs --{source}")
-    if a.eval is None and a.mix not in ("seed3", "lowvis", "rules", "speedband"):
+    if a.eval is None and a.mix not in ("seed3", "lowvis", "rules", "speedband", "twins"):
         ap.error(f"--mix {a.mix} needs --eval")
     if a.mix == "seed3":
         rows = seed3_natural(a.seed0, a.seed3)
     elif a.mix == "lowvis":
         rows = seed4_low_visibility(a.seed0, a.seed4)
-    elif a.mix == "speedband":
+    elif a.mix in ("speedband", "twins"):
         if a.seed5 is None:
-            ap.error("--mix speedband needs --seed5 too")
-        rows = speed_band(a.seed0, a.seed5, a.seed6)
+            ap.error(f"--mix {a.mix} needs --seed5 too")
+        rows = (speed_band if a.mix == "speedband" else twins)(a.seed0, a.seed5, a.seed6)
     elif a.mix == "rules":
         rows = seed5_rules(a.seed0, a.seed5)
     elif a.mix == "seed2":

@@ -1,0 +1,134 @@
+"""Counterfactual twins: a mission state moved across one of the expert's thresholds, then relabelled.
+
+Why: most of the command model's errors are comparisons of one caption number with a threshold
+(ground speed against the visibility band's limit, link against LOST_LINK_PCT, battery against its two
+thresholds, roof + CLIMB_MARGIN_M against the ceiling).  In the generator's output the two sides of a
+comparison come from different scenarios, with different phases and neighbours, so a model can learn a
+shortcut instead ("returning in low visibility -> Reduce speed", which is right ten times out of eleven
+there).  A twin keeps everything but the one reading, so the reading is the only thing that explains
+the other command: a minimal pair, as in counterfactual data augmentation.
+
+Moved readings use the generator's own sampling rules (`scenarios.mission_state`): percent readings on
+the caption grid up to their threshold, speeds and heights THRESHOLD_GAP clear of theirs.  A twin is
+kept only when it is a valid state and the expert's rule for it differs from the source's.
+"""
+
+from __future__ import annotations
+
+import random
+from collections.abc import Callable
+
+from scenarios import expert
+from scenarios.mission_state import (
+    NEAR_THRESHOLD_BAND,
+    THRESHOLD_GAP,
+    MissionState,
+    ObstacleKind,
+    Phase,
+    grid,
+    reading_above,
+    reading_below,
+)
+
+MAX_SPEED_MS = 12.0  # the generator's fastest ground speed (mission_state._visibility)
+MIN_FOG_VISIBILITY_PCT = 3.0  # the generator's lowest visibility: fog, not a blind camera
+MAX_ROOF_OVER_LIMIT_M = 60.0  # the generator's tallest building above the highest climbable roof
+MIN_BUILDING_M = 12.0  # the generator's lowest building
+_GROUNDED = (Phase.ON_GROUND, Phase.AT_HOME)
+
+
+def _ground_speed(rng: random.Random, d: dict) -> bool:
+    """Low visibility: a speed above the band's limit goes under it, and the other way round."""
+    limit = expert.visibility_speed_limit(d["visibility_pct"])
+    if limit is None or Phase(d["phase"]) in _GROUNDED:
+        return False
+    if d["ground_speed_ms"] > limit:
+        d["ground_speed_ms"] = float(rng.randint(1, int(limit)))
+        d["cruise_speed_ms"] = min(d["cruise_speed_ms"], float(rng.randint(1, int(limit))))
+    else:
+        d["ground_speed_ms"] = grid(rng, limit + THRESHOLD_GAP, MAX_SPEED_MS)
+    return True
+
+
+def _visibility(rng: random.Random, d: dict) -> bool:
+    """Visibility across LOW_VISIBILITY_PCT, or across the boundary of its speed band."""
+    bands = expert.VISIBILITY_SPEED_LIMITS
+    vis = d["visibility_pct"]
+    if vis >= expert.LOW_VISIBILITY_PCT:
+        band = rng.randrange(len(bands))
+        lo = bands[band - 1][0] if band else MIN_FOG_VISIBILITY_PCT
+        d["visibility_pct"] = reading_below(rng, bands[band][0], lo)
+        return True
+    if rng.random() < 0.5:
+        d["visibility_pct"] = reading_above(rng, expert.LOW_VISIBILITY_PCT,
+                                            expert.LOW_VISIBILITY_PCT + NEAR_THRESHOLD_BAND)
+        return True
+    band = next(i for i, (upper, _) in enumerate(bands) if vis < upper)
+    other = band + (1 if band == 0 or (band < len(bands) - 1 and rng.random() < 0.5) else -1)
+    lo = bands[other - 1][0] if other else MIN_FOG_VISIBILITY_PCT
+    d["visibility_pct"] = reading_below(rng, bands[other][0], lo)
+    return True
+
+
+def _battery(rng: random.Random, d: dict) -> bool:
+    """Battery across CRITICAL_BATTERY_PCT or LOW_BATTERY_PCT, whichever side it is on."""
+    crit, low = expert.CRITICAL_BATTERY_PCT, expert.LOW_BATTERY_PCT
+    bat = d["battery_pct"]
+    if bat < crit:
+        d["battery_pct"] = reading_above(rng, crit, low - 0.1)
+    elif bat < low:
+        d["battery_pct"] = (reading_below(rng, crit, 2.0) if rng.random() < 0.5
+                            else reading_above(rng, low, low + NEAR_THRESHOLD_BAND))
+    else:
+        d["battery_pct"] = reading_above(rng, crit, low - 0.1)
+    return True
+
+
+def _link(rng: random.Random, d: dict) -> bool:
+    """Link quality across LOST_LINK_PCT."""
+    lost = expert.LOST_LINK_PCT
+    if d["link_pct"] < lost:
+        d["link_pct"] = reading_above(rng, lost, lost + NEAR_THRESHOLD_BAND)
+    else:
+        d["link_pct"] = reading_below(rng, lost, 1.0)
+    return True
+
+
+def _roof(rng: random.Random, d: dict) -> bool:
+    """A building ahead: a roof a climb clears (height + CLIMB_MARGIN_M <= ceiling) becomes one it does not."""
+    obs = d.get("obstacle")
+    if obs is None or obs["kind"] != ObstacleKind.BUILDING.value:
+        return False
+    limit = d["ceiling_m"] - expert.CLIMB_MARGIN_M
+    if obs["height_m"] <= limit:
+        height = float(rng.randint(int(limit + THRESHOLD_GAP), int(limit + MAX_ROOF_OVER_LIMIT_M)))
+    elif limit - THRESHOLD_GAP >= MIN_BUILDING_M:
+        height = float(rng.randint(int(MIN_BUILDING_M), int(limit - THRESHOLD_GAP)))
+    else:
+        return False
+    d["obstacle"] = {**obs, "height_m": height}
+    return True
+
+
+# The thresholded readings a twin may move, by name.
+FLIPS: dict[str, Callable[[random.Random, dict], bool]] = {
+    "ground_speed": _ground_speed, "visibility": _visibility, "battery": _battery, "link": _link, "roof": _roof,
+}
+
+
+def twin(state: MissionState, flip: str, rng: random.Random) -> MissionState | None:
+    """`state` with the reading `flip` (a FLIPS key) moved across its threshold, or None.
+
+    None when the reading has no threshold to cross in this state, the moved state is not valid, or the
+    expert still applies the same rule to it (the reading did not matter there).
+    """
+    d = state.model_dump(mode="json")
+    if not FLIPS[flip](rng, d):
+        return None
+    try:
+        moved = MissionState.model_validate(d)
+    except ValueError:
+        return None
+    if expert.decide(moved).rule == expert.decide(state).rule:
+        return None
+    return moved

@@ -1,0 +1,137 @@
+"""Counterfactual twins: one reading moved across its threshold, nothing else changed, relabelled by the expert."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import random
+from pathlib import Path
+
+import pytest
+
+from scenarios import expert
+from scenarios.counterfactual import FLIPS, twin
+from scenarios.dataset import write_dataset
+from scenarios.mission_state import MissionState, ObstacleKind, Phase, sample_state
+from uav_node.commands import render, to_json
+
+# The MissionState fields each flip may change.
+CHANGED_FIELDS = {"ground_speed": {"ground_speed_ms", "cruise_speed_ms"}, "visibility": {"visibility_pct"},
+                  "battery": {"battery_pct"}, "link": {"link_pct"}, "roof": {"obstacle"}}
+# The reading each flip moves, to check it is moved both up and down across its threshold.
+READING = {"ground_speed": lambda s: s.ground_speed_ms, "visibility": lambda s: s.visibility_pct,
+           "battery": lambda s: s.battery_pct, "link": lambda s: s.link_pct, "roof": lambda s: s.obstacle.height_m}
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "sft_mix.py"
+
+
+def _states(n: int) -> list[MissionState]:
+    rng = random.Random("test-counterfactual")
+    return [sample_state(rng, rng.choice((1, 2, 3))) for _ in range(n)]
+
+
+def _band(value: float, thresholds: tuple[float, ...]) -> int:
+    return sum(value >= t for t in thresholds)
+
+
+def _crossed(flip: str, a: MissionState, b: MissionState) -> bool:
+    """Whether the flipped reading lies on the other side of (one of) its thresholds in b."""
+    if flip == "ground_speed":
+        limit = expert.visibility_speed_limit(a.visibility_pct)
+        return (a.ground_speed_ms > limit) != (b.ground_speed_ms > limit)
+    if flip == "visibility":
+        bands = tuple(upper for upper, _ in expert.VISIBILITY_SPEED_LIMITS)
+        return _band(a.visibility_pct, bands) != _band(b.visibility_pct, bands)
+    if flip == "battery":
+        bands = (expert.CRITICAL_BATTERY_PCT, expert.LOW_BATTERY_PCT)
+        return _band(a.battery_pct, bands) != _band(b.battery_pct, bands)
+    if flip == "link":
+        return (a.link_pct < expert.LOST_LINK_PCT) != (b.link_pct < expert.LOST_LINK_PCT)
+    climbable = [s.obstacle.height_m + expert.CLIMB_MARGIN_M <= s.ceiling_m for s in (a, b)]
+    return climbable[0] != climbable[1]
+
+
+@pytest.mark.parametrize("flip", sorted(FLIPS))
+def test_a_twin_moves_only_its_reading_across_the_threshold_and_changes_the_rule(flip):
+    rng = random.Random(f"twins-{flip}")
+    made = 0
+    directions = set()
+    for state in _states(600):
+        moved = twin(state, flip, rng)
+        if moved is None:
+            continue
+        made += 1
+        directions.add(READING[flip](moved) > READING[flip](state))
+        before, after = state.model_dump(), moved.model_dump()
+        changed = {k for k in before if before[k] != after[k]}
+        assert changed and changed <= CHANGED_FIELDS[flip], (flip, changed)
+        assert _crossed(flip, state, moved)
+        assert expert.decide(moved).rule != expert.decide(state).rule
+        if flip == "roof":
+            assert {k for k in before["obstacle"] if before["obstacle"][k] != after["obstacle"][k]} == {"height_m"}
+    assert made >= 20, f"only {made} twins for {flip} in 600 states"
+    assert directions == {True, False}, f"{flip} was only moved one way"
+
+
+def _returning_in_fog(speed: float) -> MissionState:
+    rng = random.Random("fog")
+    while True:
+        s = sample_state(rng, 1, "rth_phase")
+        if s.phase is Phase.RETURNING:
+            break
+    return s.model_copy(update={"visibility_pct": 40.0, "ground_speed_ms": speed})
+
+
+def test_the_returning_pair_the_model_confused_is_reduce_speed_one_side_and_return_the_other():
+    fast = _returning_in_fog(9.0)
+    assert expert.decide(fast).rule == "slow"
+    slow = twin(fast, "ground_speed", random.Random(1))
+    assert slow is not None and slow.ground_speed_ms <= 4.0
+    assert expert.decide(slow).rule == "mission_end"
+    back = twin(slow, "ground_speed", random.Random(2))
+    assert back is not None and back.ground_speed_ms >= 4.0 + 2.0 and expert.decide(back).rule == "slow"
+
+
+def test_no_twin_where_the_reading_has_no_threshold_or_does_not_matter():
+    rng = random.Random(3)
+    clear = _returning_in_fog(2.0).model_copy(update={"visibility_pct": 90.0})
+    assert twin(clear, "ground_speed", rng) is None  # good visibility: speed is compared with nothing
+    assert twin(clear, "roof", rng) is None  # no obstacle
+    landed = clear.model_copy(update={"battery_pct": 5.0})
+    assert expert.decide(landed).rule == "critical_battery"
+    assert twin(landed, "link", rng) is None  # critical battery outranks the link: the rule stays the same
+
+
+def test_twins_are_reproducible_for_a_seeded_generator():
+    states = _states(80)
+    runs = [[twin(s, f, random.Random(f"{i}-{f}")) for i, s in enumerate(states) for f in FLIPS] for _ in range(2)]
+    assert runs[0] == runs[1]
+    assert any(t is not None and t.obstacle is not None and t.obstacle.kind is ObstacleKind.BUILDING
+               for t in runs[0])
+
+
+def _sft_mix():
+    spec = importlib.util.spec_from_file_location("sft_mix", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_twins_mix_pairs_rows_with_labelled_twins_and_leaves_out_held_out_captions(tmp_path):
+    for seed, name in ((0, "seed0"), (5, "seed5"), (6, "seed6")):
+        write_dataset(tmp_path / name, n=400, seed=seed, heldout=50 if seed == 0 else 0)
+    rows = _sft_mix().twins(tmp_path / "seed0", tmp_path / "seed5", tmp_path / "seed6")
+    held = {json.loads(line)["caption"] for s in ("val", "test", "heldout")
+            for line in (tmp_path / "seed0" / f"{s}.jsonl").read_text().splitlines()}
+    sources = {r["caption"]: r for s in ("seed5", "seed6")
+               for r in map(json.loads, (tmp_path / s / "train.jsonl").read_text().splitlines())}
+    made = [r for r in rows if r["id"].startswith("t")]
+    assert made and len(made) < len(rows)
+    for r in rows:
+        assert r["caption"] not in held
+        state = MissionState.model_validate(r["state"])
+        assert r["command"] == render(expert.decide(state).command)
+        assert r["command_json"] == to_json(expert.decide(state).command)
+        if not r["id"].startswith("t"):
+            assert sources[r["caption"]] == r
+    assert all(r["caption"] not in sources for r in made)  # captioned afresh
+    assert len(made) <= len(rows) - len(made)  # each twin comes with its source row
