@@ -95,6 +95,10 @@ def eval_command(
             preds = generate_commands(net, tokenizer, captions)
         timings[split] = time.perf_counter() - started
         results[f"model ({functions}) / {split}"] = evaluate.evaluate_texts(preds, refs)
+        rules = _expert_rules(rows)
+        if rules is not None:
+            results[f"model ({functions}) / {split}"]["exact_match_by_rule"] = evaluate.exact_match_by_rule(
+                preds, refs, rules)
         if functions == "secure":  # does plaintext with the same functions predict the secure output?
             plain = generate_commands(net, tokenizer, captions)
             agree = sum(a == b for a, b in zip(plain, preds, strict=True)) / max(len(preds), 1)
@@ -112,7 +116,20 @@ def eval_command(
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report, indent=2))
     typer.echo(evaluate.table(results))
+    for name, r in results.items():
+        if "exact_match_by_rule" in r:
+            typer.echo(f"\n{name}, by expert rule:\n{evaluate.rule_table(r['exact_match_by_rule'])}")
     typer.echo(f"report: {out}")
+
+
+def _expert_rules(rows: list[dict]) -> list[str] | None:
+    """The expert rule that decides each row's state, or None when a row has no state (a foreign dataset)."""
+    if not all("state" in r for r in rows):
+        return None
+    from scenarios.expert import decide
+    from scenarios.mission_state import MissionState
+
+    return [decide(MissionState.model_validate(r["state"])).rule for r in rows]
 
 
 @train_app.command("card")

@@ -75,6 +75,27 @@ def command_metrics(preds: list[str], refs: list[str]) -> dict:
     }
 
 
+def exact_match_by_rule(preds: list[str], refs: list[str], rules: list[str]) -> dict[str, dict]:
+    """Exact match per expert rule (`scenarios.expert.decide(state).rule`), with each rule's row count.
+
+    Why: the command kinds hide which comparison failed (Return to home comes from four rules, Land from
+    three), and the model's errors are concentrated in the rules that compare a reading with a threshold.
+    """
+    if not len(preds) == len(refs) == len(rules):
+        raise ValueError("predictions, references and rules differ in number")
+    tally: dict[str, FieldTally] = {}
+    for p, r, rule in zip(preds, refs, rules, strict=True):
+        tally.setdefault(rule, FieldTally()).add(p == r)
+    return {k: {"n": t.total, "exact_match": t.rate} for k, t in sorted(tally.items(), key=lambda kv: -kv[1].total)}
+
+
+def rule_table(by_rule: dict[str, dict]) -> str:
+    """A markdown table of exact match per expert rule."""
+    lines = ["| expert rule | n | exact match |", "|---|---|---|"]
+    lines += [f"| {rule} | {v['n']} | {100 * v['exact_match']:.1f} % |" for rule, v in by_rule.items()]
+    return "\n".join(lines)
+
+
 def similarity_metrics(preds: list[str], refs: list[str], embedder=None) -> dict:
     """Cosine of sentence embeddings and BERTScore-style F1 (all-MiniLM-L6-v2, offline)."""
     from scenarios import text_metrics as tm

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections import Counter
 
 import pytest
 import torch
@@ -180,6 +181,26 @@ def test_command_metrics_on_a_hand_checked_set():
     assert far["field_accuracy"]["coordinates"] == 0.0
     with pytest.raises(ValueError):
         evaluate.command_metrics(preds, refs[:2])
+
+
+def test_exact_match_by_expert_rule_on_a_hand_checked_set(tmp_path):
+    from command_model.cli import _expert_rules
+    from scenarios.dataset import write_dataset
+
+    refs = ["Return to home", "Return to home", "Land", "Return to home"]
+    preds = ["Return to home", "Reduce speed to 4 m/s due to low visibility", "Land", "Land"]
+    by_rule = evaluate.exact_match_by_rule(preds, refs, ["mission_end", "mission_end", "at_home", "lost_link"])
+    assert by_rule == {"mission_end": {"n": 2, "exact_match": 0.5}, "at_home": {"n": 1, "exact_match": 1.0},
+                       "lost_link": {"n": 1, "exact_match": 0.0}}
+    assert list(by_rule) == ["mission_end", "at_home", "lost_link"]  # most rows first
+    assert "| mission_end | 2 | 50.0 % |" in evaluate.rule_table(by_rule)
+    with pytest.raises(ValueError):
+        evaluate.exact_match_by_rule(preds, refs, ["hold"])
+    manifest = write_dataset(tmp_path, n=200, seed=4, heldout=0)
+    rows = [json.loads(line) for line in (tmp_path / "test.jsonl").read_text().splitlines()]
+    # the generator counted the rule that labelled each row: the rules read back from the states agree
+    assert dict(Counter(_expert_rules(rows))) == manifest["splits"]["test"]["expert_rules"]
+    assert _expert_rules([{"caption": "x", "command": "Land"}]) is None
 
 
 def test_secure_generation_agrees_with_mpc_aware_plaintext(tiny_run):
