@@ -82,6 +82,10 @@ from protocol.transport import NUM_PARTIES
 KEY_ROOT = "privswarm"
 DEFAULT_READY_TIMEOUT_S = 30.0
 DEFAULT_LOST_GRACE_S = 0.5
+ABORT_DELIVERY_WAIT_S = 1.0
+"""How long abort() waits for a peer's subscriber that is not known yet.  The parties of a session subscribe
+within milliseconds of each other (CI log: 6 ms apart), so one that is just joining gets the abort frame and
+fails at once, instead of waiting out its ready timeout for peers that have left the session."""
 ABORT_TAG = b"\x00abort\x00"
 """An abort frame: this tag, then the reason in UTF-8 (a valid frame starts with framing.MAGIC, b"PS")."""
 MAX_ABORT_REASON = 400
@@ -385,10 +389,13 @@ class ZenohTransport:
         """Tell the peers this party gave up on the session (they raise PeerAborted carrying `reason`, which
         must name no secret: use abort_reason)."""
         frame = ABORT_TAG + _clean_reason(reason).encode() if reason else b""
+        deadline = time.monotonic() + ABORT_DELIVERY_WAIT_S
         for p, pub in list(self._pubs.items()):
             if p in self._lost:
                 continue
             try:
+                while p not in self._ready and not pub.matching_status.matching and time.monotonic() < deadline:
+                    time.sleep(0.002)  # zenoh keeps nothing for late subscribers: a frame put now would be lost
                 pub.put(frame)
             except Exception:  # best effort: the session may already be gone
                 pass

@@ -420,6 +420,30 @@ def test_peer_that_aborts_and_leaves_before_this_party_is_ready_fails_it_fast():
             t1.close()
 
 
+def test_abort_reaches_a_peer_that_joins_the_session_just_after():
+    """Parties 0 and 1 can abort a session (a forged frame) before party 2 has subscribed to it: the abort
+    must still reach party 2, or it waits out its ready timeout for peers that are gone and misses the next
+    request (seen in CI: the compute server stalled behind such a session)."""
+    with mesh(parties=(0, 1)) as m:
+        sid = new_session_id().hex()
+        t1 = ZenohTransport(m.sessions[1], DEPLOYMENT, sid, 1, peers=[0], presence=m.presence[1])
+        aborting = threading.Thread(target=lambda: (t1.abort("party 1 failed: ProtocolError"), t1.close()))
+        aborting.start()
+        time.sleep(0.2)  # party 0 joins after party 1 gave up
+        t0 = ZenohTransport(m.sessions[0], DEPLOYMENT, sid, 0, peers=[1], presence=m.presence[0], ready_timeout_s=8)
+        try:
+            start = time.monotonic()
+            with pytest.raises(PeerAborted) as info:
+                t0.wait_ready()
+                t0.recv(1, 8, "setup")
+            assert time.monotonic() - start < 2
+            assert "party 1 aborted" in str(info.value)
+        finally:
+            aborting.join(5)
+            t0.close()
+            t1.close()
+
+
 # -- (e) order and large frames --------------------------------------------------------
 def test_order_of_1000_frames_and_a_16_mib_frame():
     with mesh(parties=(0, 1)) as m:
