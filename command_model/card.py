@@ -16,13 +16,33 @@ from command_model import evaluate
 def _earlier_stages(model_dir: Path) -> list[str]:
     """Lines for the stages a warm-started run (--init-from) continued, from their training_stageN.json."""
     lines = []
-    for path in sorted(model_dir.glob("training_stage*.json")):
+    for path in sorted(model_dir.glob("training_stage*.json"), key=_stage_number):
         st = json.loads(path.read_text())
+        if "averaged_from" in st:  # scripts/average_weights.py: no training of its own
+            lines.append(f"- Before that, stage {st['stage']}: `{st['command']}`: the element-wise mean of the "
+                         f"weights of {', '.join(st['averaged_from'])}, no training; {st['stopped']}.")
+            continue
         last = st["history"][-1]
         lines.append(f"- Before that, stage {st['stage']}: `{st['command']}` (dropout {st['dropout']}, lr {st['lr']}): "
                      f"{st['steps']} steps, {last['elapsed_s'] / 60:.1f} min, validation loss {last['val_loss']:.4f}; "
                      f"{st['stopped']}.")
     return lines
+
+
+def _stage_number(path: Path) -> tuple[int, str]:
+    """training_stage10.json sorts after training_stage9.json."""
+    digits = "".join(ch for ch in path.stem.removeprefix("training_stage") if ch.isdigit())
+    return (int(digits) if digits else 0, path.name)
+
+
+def _averaged_line(model_dir: Path) -> list[str]:
+    """A line saying the weights are a mean of models (averaged.json from scripts/average_weights.py)."""
+    path = model_dir / "averaged.json"
+    if not path.exists():
+        return []
+    names = [m["model"] for m in json.loads(path.read_text())["models"]]
+    return [f"- Weights: the element-wise mean of {len(names)} models' weights ({', '.join(names)}; "
+            "`scripts/average_weights.py`). The run figures below are those of the last one."]
 
 
 def _size_mb(directory: Path) -> float:
@@ -75,6 +95,7 @@ def write_card(model_dir: Path, eval_jsons: list[Path], train_command: str, eval
         "## Training",
         "",
         f"- Command: `{train_command}`",
+        *_averaged_line(model_dir),
         *data_lines,
         f"- AdamW (lr {cfg['lr']}, weight decay {cfg['weight_decay']}, betas 0.9/0.98), "
         f"{cfg['warmup_ratio']:.0%} warm-up then linear decay, batch {cfg['batch_size']}, dropout {cfg['dropout']}, "

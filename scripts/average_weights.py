@@ -4,7 +4,8 @@ Two fine-tuning stages from the same starting point that trade errors between ru
 Climb, the other at Detour, say) average into a model better than either: the shipped stage-10 default
 is the mean of stage 9's and stage 9b's weights (command_model/default/README.md).  Every file except
 model.safetensors is copied from the last model named, so the tokenizer and config must agree;
-that is checked before anything is written.
+that is checked before anything is written.  averaged.json records which models were averaged (and each
+one's training summary), so the model card can say the weights are a mean and not the last run's.
 
   python scripts/average_weights.py runs/sft10 runs/sft11 --out runs/stage10
 """
@@ -20,6 +21,17 @@ import torch
 from safetensors.torch import load_file, save_file
 
 SHAPE_KEYS = ("n_layer", "n_embd", "n_head", "n_positions", "vocab_size")
+
+
+AVERAGED_FILE = "averaged.json"
+
+
+def _summary(model: Path) -> dict:
+    """What the card needs of a source model: its directory and its training run's headline figures."""
+    path = model / "training.json"
+    t = json.loads(path.read_text()) if path.exists() else {}
+    return {"model": str(model), **{k: t[k] for k in ("steps", "best_val_loss", "wall_minutes", "stop_reason")
+                                    if k in t}}
 
 
 def average(models: list[Path], out: Path) -> None:
@@ -38,6 +50,7 @@ def average(models: list[Path], out: Path) -> None:
         if f.is_file() and f.name != "model.safetensors":
             shutil.copyfile(f, out / f.name)
     save_file(mean, str(out / "model.safetensors"), metadata={"format": "pt"})
+    (out / AVERAGED_FILE).write_text(json.dumps({"models": [_summary(m) for m in models]}, indent=2) + "\n")
 
 
 def main() -> None:

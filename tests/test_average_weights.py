@@ -40,6 +40,8 @@ def test_the_mean_of_the_weights_with_the_last_models_other_files(tmp_path):
         assert torch.allclose(got[k], (a[k] + b[k]) / 2, atol=1e-6)
         assert not torch.allclose(got[k], a[k]) and not torch.allclose(got[k], b[k])
     assert json.loads((tmp_path / "out" / "config.json").read_text())["seed"] == 2
+    record = json.loads((tmp_path / "out" / "averaged.json").read_text())
+    assert [m["model"] for m in record["models"]] == [str(tmp_path / "a"), str(tmp_path / "b")]
 
 
 @pytest.mark.parametrize("other", [{"n_embd": 4}, {"tokenizer": '{"model": "other"}'}])
@@ -47,5 +49,14 @@ def test_models_of_another_shape_or_tokenizer_are_refused(tmp_path, other):
     _model(tmp_path / "a", 1)
     _model(tmp_path / "b", 2, **other)
     with pytest.raises(SystemExit, match="shape or tokenizer"):
+        _script().average([tmp_path / "a", tmp_path / "b"], tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+
+
+def test_models_holding_different_tensors_are_refused(tmp_path):
+    _model(tmp_path / "a", 1)
+    weights = _model(tmp_path / "b", 2)
+    save_file({**weights, "extra.weight": torch.zeros(2)}, str(tmp_path / "b" / "model.safetensors"))
+    with pytest.raises(SystemExit, match="different tensors"):
         _script().average([tmp_path / "a", tmp_path / "b"], tmp_path / "out")
     assert not (tmp_path / "out").exists()

@@ -152,12 +152,23 @@ def test_card_states_the_data_note_and_the_replaced_models_figures(tiny_run, tmp
     (tmp_path / "new.json").write_text(json.dumps({"results": new, "machine": machine}))
     (tmp_path / "old.json").write_text(json.dumps({"results": old, "machine": machine}))
     (run / "dataset.json").write_text(json.dumps({"note": "two seeds, shuffled"}))
+    (run / "averaged.json").write_text(json.dumps({"models": [{"model": "runs/a"}, {"model": "runs/b"}]}))
+    stages = {9: {"stage": 9, "command": "train 9", "stopped": "done", "steps": 5, "dropout": 0.1, "lr": 1e-4,
+                  "history": [{"elapsed_s": 60.0, "val_loss": 0.5}]},
+              10: {"stage": 10, "command": "average 9 and 9b", "stopped": "shipped before", "averaged_from":
+                   ["stage 9", "stage 9b"]}}
+    for n, st in stages.items():
+        (run / f"training_stage{n}.json").write_text(json.dumps(st))
     try:
         card = write_card(run, [tmp_path / "new.json"], "train it", ["eval it"],
                           previous_jsons=[tmp_path / "old.json"]).read_text()
     finally:
-        (run / "dataset.json").unlink()
+        for f in ("dataset.json", "averaged.json", "training_stage9.json", "training_stage10.json"):
+            (run / f).unlink()
     assert "- Data: two seeds, shuffled" in card
+    assert "- Weights: the element-wise mean of 2 models' weights (runs/a, runs/b;" in card
+    assert card.index("stage 9: `train 9`") < card.index(
+        "stage 10: `average 9 and 9b`: the element-wise mean of the weights of stage 9, stage 9b, no training")
     em_new, em_old = new["model (mpc) / test"]["exact_match"], old["model (mpc) / test"]["exact_match"]
     assert f"| model (mpc) / test | {len(refs)} | {100 * em_new:.2f} % |" in card
     assert f"| previous model (mpc) / test | {len(refs)} | {100 * em_old:.2f} % |" in card
