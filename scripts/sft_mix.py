@@ -55,6 +55,7 @@ import argparse
 import json
 import random
 import shutil
+from dataclasses import dataclass
 from pathlib import Path
 
 STAGE3_ROWS = 36_000  # rows of the pool the previous stage (sft3) trained on, in pool order
@@ -78,16 +79,33 @@ RULES_LOWVIS_KEEP = 0.6  # low-visibility rows whichever rule decides them (see 
 SPEEDBAND_ABOVE_KEEP = 0.5  # speedband: the other side of the comparison, so Reduce speed is not forgotten
 SPEEDBAND_OTHER_KEEP = 0.08  # speedband: rows at good visibility, so the rules there are not forgotten
 
-# twins: how often a row of each expert rule is paired with its twin. The rules stage 10 (the mean of 9 and 9b)
-# got wrong most are the threshold comparisons (seed 0's test split: slow 79.7 %, lost link 64.6 %, stand down
-# 82.6 %, detour 85.3 %, climb 90.8 %, mission end 85.8 %, critical battery 92.6 %, low battery 91.5 %).
-TWIN_KEEP = {"slow": 0.35, "lost_link": 0.7, "stand_down": 0.7, "low_battery": 0.4, "critical_battery": 0.25,
-             "climb": 0.2, "detour": 0.25, "mission_end": 0.5}
-TWIN_DEFAULT_KEEP = 0.03  # any other rule: its row may still have a reading near a threshold worth flipping
-TWIN_OTHER_KEEP = 0.05  # rows without a twin, so the rules with no threshold are not forgotten
+@dataclass(frozen=True)
+class TwinMix:
+    """A twins mix: which rows are paired with their counterfactual twin, and how many other rows are kept."""
+
+    keep: dict[str, float]  # probability of pairing a row of this expert rule with its twin
+    default_keep: float  # the same for any other rule
+    other_keep: float  # rows without a twin, so the rules with no threshold are not forgotten
+    rng: str  # the mix's random.Random seed
+    only_first: frozenset[str] = frozenset()  # rules whose rows get only their TWIN_FIRST twin, or none
+
+
 # Readings to move first per source rule (its own comparison); the rest are tried after, in random order.
 TWIN_FIRST = {"slow": "ground_speed", "lost_link": "link", "stand_down": "battery", "low_battery": "battery",
               "critical_battery": "battery", "climb": "roof", "detour": "roof", "mission_end": "ground_speed"}
+# Stage 11 (from stage 10, the mean of 9 and 9b), weighted to the rules stage 10 got wrong most on seed 0's
+# test split; they are the threshold comparisons (slow 79.7 %, lost link 64.6 %, stand down 82.6 %, detour
+# 85.3 %, climb 90.8 %, mission end 85.8 %, critical battery 92.6 %, low battery 91.5 %).
+TWINS = TwinMix(keep={"slow": 0.35, "lost_link": 0.7, "stand_down": 0.7, "low_battery": 0.4,
+                      "critical_battery": 0.25, "climb": 0.2, "detour": 0.25, "mission_end": 0.5},
+                default_keep=0.03, other_keep=0.05, rng="privswarm-sft12")
+# Stage 12 (from the mean of stages 10 and 11): stage 11 alone lost ground outside the paired rules (Hold 96.7 ->
+# 93.8 %, Reroute 97.8 -> 94.4 %) and on both Climb and Detour (detours of vehicles and aircraft, which have no
+# roof to move, had been paired with battery and link twins). So: three times the unpaired rows, no pairs for
+# rules without a threshold of their own, and Climb / Detour rows paired only across the roof comparison.
+TWINS2 = TwinMix(keep={"slow": 0.35, "lost_link": 0.8, "stand_down": 0.8, "low_battery": 0.2,
+                       "critical_battery": 0.3, "climb": 0.15, "detour": 0.3, "mission_end": 0.4},
+                 default_keep=0.0, other_keep=0.15, rng="privswarm-sft13", only_first=frozenset({"climb", "detour"}))
 
 
 def _rows(path: Path) -> list[dict]:
@@ -203,7 +221,7 @@ def speed_band(seed0: Path, seed5: Path, seed6: Path) -> list[dict]:
     return keep
 
 
-def _twin_row(row: dict, rng: random.Random) -> dict | None:
+def _twin_row(row: dict, rng: random.Random, only_first: frozenset[str] = frozenset()) -> dict | None:
     """`row`'s counterfactual twin as a dataset row, or None when no reading of its state has one."""
     from scenarios.captions import TRAIN_FAMILIES, render_caption
     from scenarios.counterfactual import FLIPS, twin
@@ -215,6 +233,8 @@ def _twin_row(row: dict, rng: random.Random) -> dict | None:
     rule = decide(state).rule
     order = [f for f in FLIPS if f != TWIN_FIRST.get(rule)]
     rng.shuffle(order)
+    if rule in only_first:
+        order = []
     if rule in TWIN_FIRST:
         order.insert(0, TWIN_FIRST[rule])
     fam = next(f for f in TRAIN_FAMILIES if f.name == row["style"])
@@ -231,23 +251,23 @@ def _twin_row(row: dict, rng: random.Random) -> dict | None:
     return None
 
 
-def twins(seed0: Path, seed5: Path, seed6: Path) -> list[dict]:
+def twins(seed0: Path, seed5: Path, seed6: Path, mix: TwinMix = TWINS) -> list[dict]:
     from scenarios.expert import decide
     from scenarios.mission_state import MissionState
 
     held = _held_out(seed0)
-    rng = random.Random("privswarm-sft12")
+    rng = random.Random(mix.rng)
     keep = []
     for r in _rows(seed5 / "train.jsonl") + _rows(seed6 / "train.jsonl"):
         if r["caption"] in held:
             continue
         rule = decide(MissionState.model_validate(r["state"])).rule
-        if rng.random() < TWIN_KEEP.get(rule, TWIN_DEFAULT_KEEP):
-            t = _twin_row(r, rng)
+        if rng.random() < mix.keep.get(rule, mix.default_keep):
+            t = _twin_row(r, rng, mix.only_first)
             if t is not None and t["caption"] not in held:
                 keep.extend([r, t])
                 continue
-        if rng.random() < TWIN_OTHER_KEEP:
+        if rng.random() < mix.other_keep:
             keep.append(r)
     rng.shuffle(keep)
     return keep
@@ -264,24 +284,27 @@ def main() -> None:
     ap.add_argument("--seed6", type=Path, help="privswarm dataset generate --seed 6 --n 120000 --heldout 0 output")
     ap.add_argument("--eval", type=Path, help="the previous default's eval-mpc.json (weighted, fresh, seed2)")
     ap.add_argument("--mix", choices=("weighted", "fresh", "seed2", "seed3", "lowvis", "rules", "speedband",
-                                      "twins"), required=True)
+                                      "twins", "twins2"), required=True)
     ap.add_argument("--out", type=Path, required=True)
     a = ap.parse_args()
     sources = {"seed2": "seed2", "seed3": "seed3", "lowvis": "seed4", "rules": "seed5", "speedband": "seed6",
-               "twins": "seed6"}
+               "twins": "seed6", "twins2": "seed6"}
     source = sources.get(a.mix, "seed1")
     if getattr(a, source) is None:
         ap.error(f"--mix {a.mix} needs --{source}")
-    if a.eval is None and a.mix not in ("seed3", "lowvis", "rules", "speedband", "twins"):
+    if a.eval is None and a.mix not in ("seed3", "lowvis", "rules", "speedband", "twins", "twins2"):
         ap.error(f"--mix {a.mix} needs --eval")
     if a.mix == "seed3":
         rows = seed3_natural(a.seed0, a.seed3)
     elif a.mix == "lowvis":
         rows = seed4_low_visibility(a.seed0, a.seed4)
-    elif a.mix in ("speedband", "twins"):
+    elif a.mix in ("speedband", "twins", "twins2"):
         if a.seed5 is None:
             ap.error(f"--mix {a.mix} needs --seed5 too")
-        rows = (speed_band if a.mix == "speedband" else twins)(a.seed0, a.seed5, a.seed6)
+        if a.mix == "speedband":
+            rows = speed_band(a.seed0, a.seed5, a.seed6)
+        else:
+            rows = twins(a.seed0, a.seed5, a.seed6, TWINS if a.mix == "twins" else TWINS2)
     elif a.mix == "rules":
         rows = seed5_rules(a.seed0, a.seed5)
     elif a.mix == "seed2":

@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import random
+import sys
 from pathlib import Path
 
 import pytest
@@ -112,14 +113,17 @@ def test_twins_are_reproducible_for_a_seeded_generator():
 def _sft_mix():
     spec = importlib.util.spec_from_file_location("sft_mix", SCRIPT)
     module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclasses look their module up there
     spec.loader.exec_module(module)
     return module
 
 
-def test_the_twins_mix_pairs_rows_with_labelled_twins_and_leaves_out_held_out_captions(tmp_path):
+@pytest.mark.parametrize("mix", ["TWINS", "TWINS2"])
+def test_the_twins_mix_pairs_rows_with_labelled_twins_and_leaves_out_held_out_captions(tmp_path, mix):
     for seed, name in ((0, "seed0"), (5, "seed5"), (6, "seed6")):
         write_dataset(tmp_path / name, n=400, seed=seed, heldout=50 if seed == 0 else 0)
-    rows = _sft_mix().twins(tmp_path / "seed0", tmp_path / "seed5", tmp_path / "seed6")
+    sft_mix = _sft_mix()
+    rows = sft_mix.twins(tmp_path / "seed0", tmp_path / "seed5", tmp_path / "seed6", getattr(sft_mix, mix))
     held = {json.loads(line)["caption"] for s in ("val", "test", "heldout")
             for line in (tmp_path / "seed0" / f"{s}.jsonl").read_text().splitlines()}
     sources = {r["caption"]: r for s in ("seed5", "seed6")
