@@ -123,6 +123,9 @@ def write_card(model_dir: Path, eval_jsons: list[Path], train_command: str, eval
         lines.append(f"- Targets on the test split (n = {full['n']}): exact match >= 95 %: {100 * em:.2f} % "
                      f"({verdict(em, 0.95)}); parse rate >= 99.5 %: {100 * pr:.2f} % ({verdict(pr, 0.995)}); "
                      f"cosine >= 0.98: {cos:.4f} ({verdict(cos, 0.98)}).")
+        if "exact_match_by_rule" in full:
+            lines += ["", "Exact match on the test split by the expert rule that decides each caption "
+                      "(`scenarios/expert.py`):", "", evaluate.rule_table(full["exact_match_by_rule"])]
     if previous_jsons:
         lines += ["", "The model this one replaced, evaluated the same way on the same splits:", "",
                   evaluate.table({f"previous {k}": v for k, v in _results(previous_jsons).items()}), ""]

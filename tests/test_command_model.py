@@ -146,6 +146,7 @@ def test_card_states_the_data_note_and_the_replaced_models_figures(tiny_run, tmp
     preds = generate_commands(*load_model(run), [r["caption"] for r in rows])
     machine = {"cpu": "x", "cores": 1}
     new = {"model (mpc) / test": evaluate.command_metrics(preds, refs)}
+    new["model (mpc) / test"]["exact_match_by_rule"] = {"hold": {"n": 3, "exact_match": 2 / 3}}
     old = {"model (mpc) / test": evaluate.command_metrics(["Land"] * len(refs), refs)}
     for m in (*new.values(), *old.values()):
         m["cosine"] = m["bertscore_f1"] = {"mean": 0.5}
@@ -173,6 +174,7 @@ def test_card_states_the_data_note_and_the_replaced_models_figures(tiny_run, tmp
     assert f"| model (mpc) / test | {len(refs)} | {100 * em_new:.2f} % |" in card
     assert f"| previous model (mpc) / test | {len(refs)} | {100 * em_old:.2f} % |" in card
     assert "not evaluated under secret sharing" in card
+    assert "| hold | 3 | 66.7 % |" in card
 
 
 # -- evaluation metrics ------------------------------------------------------------------
