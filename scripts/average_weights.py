@@ -1,7 +1,7 @@
 """Average the weights of fine-tuned command models of the same shape (uniform "model soup").
 
 Two fine-tuning stages from the same starting point that trade errors between rules (one better at
-Climb, the other at Detour, say) average into a model better than either: the shipped stage-10 default
+Climb, the other at Detour, say) average into a model better than either: stage 10 (the default before stage 13)
 is the mean of stage 9's and stage 9b's weights (command_model/default/README.md).  Every file except
 model.safetensors is copied from the last model named, so the tokenizer and config must agree;
 that is checked before anything is written.  averaged.json records which models were averaged (and each

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
+from pathlib import Path
 
 import pytest
 
@@ -15,18 +17,24 @@ from uav_node import commands as cl
 MAX_SHIPPED_MB = 20.0  # the bound on what the repository carries
 FRESH_SEED = 987  # not the dataset's seed 0: captions the model has not been trained on
 FRESH_SAMPLES = 120
-# A regression guard, not the target: the shipped model measures 92.73 % exact match on the 3000-caption test
+# A regression guard, not the target: the shipped model measures 93.10 % exact match on the 3000-caption test
 # split (dataset generator v3) and 95.0 % on these 120 fresh captions (the 95 % on the test split is not
 # reached yet; see its model card).  An untrained or swapped model scores about 0 %, so this still fails on a
 # broken model or tokenizer.
 MIN_EXACT_MATCH = 0.75
 # The secure demo's formation-change caption with the local time right before the battery: the stage-5 model
-# answered Land for 6 of these 15 (it read the hour as the battery level); stages 7 to 10 answer all 15 right.
+# answered Land for 6 of these 15 (it read the hour as the battery level); stages 7 to 10 and 13 (the default)
+# answer all 15 right.
 TIME_BEFORE_BATTERY = [
     f"formation change ordered, NFZ-1 active but off the route, local time {hour}:37, {battery}% battery, "
     "target formation wedge with 6 m spacing, heading 0.0\u00b0."
     for hour in ("09", "13", "14", "16", "21") for battery in (33, 40, 50)]
 MIN_TIME_BEFORE_BATTERY_RIGHT = 13  # of 15: a margin for a retrained model, well above the previous default's 9
+# scripts/probe_return.py's short returning-in-fog captions: stage 10 answered Reduce speed to all 96 under the
+# limit (the urban-8 stuck return), stage 13 gets 63 of them and 48 of the 48 above it right.
+MIN_RETURN_UNDER_LIMIT_RIGHT = 48  # of 96
+MIN_SLOW_ABOVE_LIMIT_RIGHT = 44  # of 48: right on one side must not come from always saying Return to home
+PROBE_SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "probe_return.py"
 
 
 def test_shipped_files_and_size():
@@ -70,3 +78,14 @@ def test_a_local_time_before_the_battery_is_not_read_as_the_battery(shipped):
     right = sum(p == want for p in preds)
     assert right >= MIN_TIME_BEFORE_BATTERY_RIGHT, [(c[57:80], p) for c, p in zip(TIME_BEFORE_BATTERY, preds,
                                                                                     strict=True) if p != want]
+
+
+def test_a_uav_returning_in_fog_under_the_limit_is_sent_home_not_slowed(shipped):
+    spec = importlib.util.spec_from_file_location("probe_return", PROBE_SCRIPT)
+    probe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(probe)
+    probes = probe.probe_captions()
+    preds = generate_commands(*shipped, [c for c, _ in probes])
+    under = sum(p == w for (_, w), p in zip(probes, preds, strict=True) if w == "Return to home")
+    above = sum(p == w for (_, w), p in zip(probes, preds, strict=True) if w != "Return to home")
+    assert under >= MIN_RETURN_UNDER_LIMIT_RIGHT and above >= MIN_SLOW_ABOVE_LIMIT_RIGHT, (under, above)
