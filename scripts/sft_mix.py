@@ -99,10 +99,10 @@ TWIN_FIRST = {"slow": "ground_speed", "lost_link": "link", "stand_down": "batter
 TWINS = TwinMix(keep={"slow": 0.35, "lost_link": 0.7, "stand_down": 0.7, "low_battery": 0.4,
                       "critical_battery": 0.25, "climb": 0.2, "detour": 0.25, "mission_end": 0.5},
                 default_keep=0.03, other_keep=0.05, rng="privswarm-sft12")
-# Stage 12 (from the mean of stages 10 and 11): stage 11 alone lost ground outside the paired rules (Hold 96.7 ->
-# 93.8 %, Reroute 97.8 -> 94.4 %) and on both Climb and Detour (detours of vehicles and aircraft, which have no
-# roof to move, had been paired with battery and link twins). So: three times the unpaired rows, no pairs for
-# rules without a threshold of their own, and Climb / Detour rows paired only across the roof comparison.
+# Stage 13 (from stage 12, the mean of stages 10 and 11): stage 11 alone lost ground outside the paired rules
+# (Hold 96.7 -> 93.8 %, Reroute 97.8 -> 94.4 %) and on both Climb and Detour (detours of vehicles and aircraft,
+# which have no roof to move, had been paired with battery and link twins). So: three times the unpaired rows,
+# no pairs for rules without a threshold of their own, and Climb / Detour rows paired only across the roof.
 TWINS2 = TwinMix(keep={"slow": 0.35, "lost_link": 0.8, "stand_down": 0.8, "low_battery": 0.2,
                        "critical_battery": 0.3, "climb": 0.15, "detour": 0.3, "mission_end": 0.4},
                  default_keep=0.0, other_keep=0.15, rng="privswarm-sft13", only_first=frozenset({"climb", "detour"}))
