@@ -2,11 +2,8 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import random
-import sys
-from pathlib import Path
 
 import pytest
 
@@ -14,6 +11,7 @@ from scenarios import expert
 from scenarios.counterfactual import FLIPS, twin
 from scenarios.dataset import write_dataset
 from scenarios.mission_state import MissionState, ObstacleKind, Phase, sample_state
+from tests.scripts import load_script
 from uav_node.commands import render, to_json
 
 # The MissionState fields each flip may change.
@@ -22,7 +20,6 @@ CHANGED_FIELDS = {"ground_speed": {"ground_speed_ms", "cruise_speed_ms"}, "visib
 # The reading each flip moves, to check it is moved both up and down across its threshold.
 READING = {"ground_speed": lambda s: s.ground_speed_ms, "visibility": lambda s: s.visibility_pct,
            "battery": lambda s: s.battery_pct, "link": lambda s: s.link_pct, "roof": lambda s: s.obstacle.height_m}
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "sft_mix.py"
 
 
 def _states(n: int) -> list[MissionState]:
@@ -111,11 +108,7 @@ def test_twins_are_reproducible_for_a_seeded_generator():
 
 
 def _sft_mix():
-    spec = importlib.util.spec_from_file_location("sft_mix", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # its dataclasses look their module up there
-    spec.loader.exec_module(module)
-    return module
+    return load_script("sft_mix")
 
 
 @pytest.mark.parametrize("mix", ["TWINS", "TWINS2"])

@@ -2,16 +2,15 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
-from pathlib import Path
 
 import pytest
 
 from command_model import DEFAULT_MODEL_DIR
 from command_model.generate import generate_commands, load_model
 from scenarios.dataset import generate
+from tests.scripts import load_script
 from uav_node import commands as cl
 
 MAX_SHIPPED_MB = 20.0  # the bound on what the repository carries
@@ -34,7 +33,6 @@ MIN_TIME_BEFORE_BATTERY_RIGHT = 13  # of 15: a margin for a retrained model, wel
 # limit (the urban-8 stuck return), stage 13 gets 63 of them and 48 of the 48 above it right.
 MIN_RETURN_UNDER_LIMIT_RIGHT = 48  # of 96
 MIN_SLOW_ABOVE_LIMIT_RIGHT = 44  # of 48: right on one side must not come from always saying Return to home
-PROBE_SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "probe_return.py"
 
 
 def test_shipped_files_and_size():
@@ -81,10 +79,7 @@ def test_a_local_time_before_the_battery_is_not_read_as_the_battery(shipped):
 
 
 def test_a_uav_returning_in_fog_under_the_limit_is_sent_home_not_slowed(shipped):
-    spec = importlib.util.spec_from_file_location("probe_return", PROBE_SCRIPT)
-    probe = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(probe)
-    probes = probe.probe_captions()
+    probes = load_script("probe_return").probe_captions()
     preds = generate_commands(*shipped, [c for c, _ in probes])
     under = sum(p == w for (_, w), p in zip(probes, preds, strict=True) if w == "Return to home")
     above = sum(p == w for (_, w), p in zip(probes, preds, strict=True) if w != "Return to home")

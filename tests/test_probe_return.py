@@ -2,20 +2,14 @@
 
 from __future__ import annotations
 
-import importlib.util
 import re
-from pathlib import Path
 
 from scenarios.expert import visibility_speed_limit
-
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "probe_return.py"
+from tests.scripts import load_script
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location("probe_return", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("probe_return")
 
 
 def test_under_the_limit_the_answer_is_return_to_home_and_above_it_reduce_speed():
