@@ -72,8 +72,16 @@ class Scheduler:
                 self._reject(request_id, f"parties {missing} did not receive this request in time")
 
     def batch_finished(self, now: float | None = None) -> None:
-        """The leader's last session ended: the clients it served ask again within moments."""
+        """The leader's last session ended: the clients it served ask again within moments.
+
+        The leader runs a session on the thread that reads the parties' reports, so a report that arrived
+        during the session is still queued, not lost: every pending request's arrival deadline starts again
+        now.  Otherwise the first report read after a long session could expire a request whose other report
+        is queued right behind it (seen in the demo: a 27.6 s session, "parties [1] did not receive this
+        request in time" for a request party 1 had reported 1 ms after the others)."""
         self._last_finished = time.monotonic() if now is None else now
+        for entry in self._pending.values():
+            entry.first_seen = max(entry.first_seen, self._last_finished)
 
     def next_batch(self, now: float | None = None) -> list[str]:
         """The next requests to run together: up to max_batch, once the oldest ready one has waited

@@ -76,3 +76,21 @@ def test_a_request_ready_during_a_session_waits_for_that_sessions_clients():
     s.batch_finished(now=50.0)
     assert s.next_batch(now=50.2) == []
     assert s.next_batch(now=50.6) == ["e"]  # nobody else came within the window
+
+
+def test_reports_queued_behind_a_long_session_do_not_expire_the_request():
+    s = Scheduler(arrival_deadline_s=10.0)
+    s.note(0, "r", "d", now=0.0)  # the leader and party 2 reported; the leader then ran a 27 s session
+    s.batch_finished(now=27.0)
+    s.note(2, "r", "d", now=27.0)
+    s.expire(now=27.0)  # party 1's report is queued right behind party 2's
+    assert s.take_rejections() == []
+    s.note(1, "r", "d", now=27.0)
+    assert s.next_batch(now=27.0) == ["r"]
+    s.note(0, "q", "d", now=30.0)  # a party that never reports still expires, a deadline after the session
+    s.batch_finished(now=35.0)
+    s.expire(now=44.0)
+    assert s.take_rejections() == []
+    s.expire(now=45.5)
+    (rejected,) = s.take_rejections()
+    assert rejected[0] == "q" and "parties [1, 2]" in rejected[1]
