@@ -8,7 +8,7 @@ shortcut instead ("returning in low visibility -> Reduce speed", which is right 
 there).  A twin keeps everything but the one reading, so the reading is the only thing that explains
 the other command: a minimal pair, as in counterfactual data augmentation.
 
-Moved readings use the generator's own sampling rules (`scenarios.mission_state`): percent readings on
+Moved readings use the generator's own sampling rules and bounds (`scenarios.mission_state`): percent readings on
 the caption grid up to their threshold, speeds and heights THRESHOLD_GAP clear of theirs.  A twin is
 kept only when it is a valid state and the expert's rule for it differs from the source's.
 """
@@ -20,20 +20,20 @@ from collections.abc import Callable
 
 from scenarios import expert
 from scenarios.mission_state import (
+    MAX_FAST_SPEED_MS,
+    MAX_ROOF_OVER_LIMIT_M,
+    MIN_BUILDING_M,
     NEAR_THRESHOLD_BAND,
     THRESHOLD_GAP,
     MissionState,
     ObstacleKind,
     Phase,
     grid,
+    low_visibility_reading,
     reading_above,
     reading_below,
 )
 
-MAX_SPEED_MS = 12.0  # the generator's fastest ground speed (mission_state._visibility)
-MIN_FOG_VISIBILITY_PCT = 3.0  # the generator's lowest visibility: fog, not a blind camera
-MAX_ROOF_OVER_LIMIT_M = 60.0  # the generator's tallest building above the highest climbable roof
-MIN_BUILDING_M = 12.0  # the generator's lowest building
 _GROUNDED = (Phase.ON_GROUND, Phase.AT_HOME)
 
 
@@ -46,7 +46,7 @@ def _ground_speed(rng: random.Random, d: dict) -> bool:
         d["ground_speed_ms"] = float(rng.randint(1, int(limit)))
         d["cruise_speed_ms"] = min(d["cruise_speed_ms"], float(rng.randint(1, int(limit))))
     else:
-        d["ground_speed_ms"] = grid(rng, limit + THRESHOLD_GAP, MAX_SPEED_MS)
+        d["ground_speed_ms"] = grid(rng, limit + THRESHOLD_GAP, MAX_FAST_SPEED_MS)
     return True
 
 
@@ -55,9 +55,7 @@ def _visibility(rng: random.Random, d: dict) -> bool:
     bands = expert.VISIBILITY_SPEED_LIMITS
     vis = d["visibility_pct"]
     if vis >= expert.LOW_VISIBILITY_PCT:
-        band = rng.randrange(len(bands))
-        lo = bands[band - 1][0] if band else MIN_FOG_VISIBILITY_PCT
-        d["visibility_pct"] = reading_below(rng, bands[band][0], lo)
+        d["visibility_pct"] = low_visibility_reading(rng, rng.randrange(len(bands)))
         return True
     if rng.random() < 0.5:
         d["visibility_pct"] = reading_above(rng, expert.LOW_VISIBILITY_PCT,
@@ -65,8 +63,7 @@ def _visibility(rng: random.Random, d: dict) -> bool:
         return True
     band = next(i for i, (upper, _) in enumerate(bands) if vis < upper)
     other = band + (1 if band == 0 or (band < len(bands) - 1 and rng.random() < 0.5) else -1)
-    lo = bands[other - 1][0] if other else MIN_FOG_VISIBILITY_PCT
-    d["visibility_pct"] = reading_below(rng, bands[other][0], lo)
+    d["visibility_pct"] = low_visibility_reading(rng, other)
     return True
 
 
@@ -101,9 +98,9 @@ def _roof(rng: random.Random, d: dict) -> bool:
         return False
     limit = d["ceiling_m"] - expert.CLIMB_MARGIN_M
     if obs["height_m"] <= limit:
-        height = float(rng.randint(int(limit + THRESHOLD_GAP), int(limit + MAX_ROOF_OVER_LIMIT_M)))
+        height = float(rng.randint(int(limit + THRESHOLD_GAP), int(limit) + MAX_ROOF_OVER_LIMIT_M))
     elif limit - THRESHOLD_GAP >= MIN_BUILDING_M:
-        height = float(rng.randint(int(MIN_BUILDING_M), int(limit - THRESHOLD_GAP)))
+        height = float(rng.randint(MIN_BUILDING_M, int(limit - THRESHOLD_GAP)))
     else:
         return False
     d["obstacle"] = {**obs, "height_m": height}

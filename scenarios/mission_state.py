@@ -206,6 +206,10 @@ LEVELS = (1, 2, 3)
 # dataset teaches the rule, not a coin flip on the boundary digit (the expert itself is defined on every
 # value).  Percent readings are the exception (`reading_below`): they are sampled up to the threshold.
 THRESHOLD_GAP = 2.0
+MIN_BUILDING_M = 12  # the lowest building ahead: taller than street furniture, so worth a climb or a detour
+MAX_ROOF_OVER_LIMIT_M = 60  # the tallest building ahead, above the highest roof a climb may clear
+MAX_FAST_SPEED_MS = 12.0  # the fastest ground speed of a state "too fast for its visibility" (rule 8)
+MIN_FOG_VISIBILITY_PCT = 3.0  # the lowest visibility sampled: fog, not a blind camera
 DECIMAL_SHARE = 0.2  # share of coordinates / speeds drawn with one decimal instead of whole metres
 READING_DECIMAL_SHARE = 0.3  # share of percent readings (battery, link, visibility) with one decimal, as onboard
 # Nominal battery / link draws: this share lies just above the threshold (the competing-value band), at every
@@ -418,8 +422,8 @@ def _obstacle(kind: ObstacleKind, climbable: bool | None = None, near: bool = Tr
         if kind is ObstacleKind.BUILDING:
             limit = ceiling - ex.CLIMB_MARGIN_M  # highest roof a climb may clear
             cl = climbable if climbable is not None else rng.random() < 0.5
-            h = rng.randint(12, int(limit - THRESHOLD_GAP)) if cl else \
-                rng.randint(int(limit + THRESHOLD_GAP), int(limit) + 60)
+            h = rng.randint(MIN_BUILDING_M, int(limit - THRESHOLD_GAP)) if cl else \
+                rng.randint(int(limit + THRESHOLD_GAP), int(limit) + MAX_ROOF_OVER_LIMIT_M)
             obs["height_m"] = float(h)
             if near:
                 _fly_below(rng, d, min(h, ceiling))
@@ -445,15 +449,21 @@ def _visibility(fast: bool):
     def apply(rng: random.Random, d: dict) -> None:
         bands = _ex().VISIBILITY_SPEED_LIMITS
         band = rng.randrange(len(bands))
-        lo = bands[band - 1][0] if band else 3.0  # 3 %: fog, not a blind camera
-        upper, limit = bands[band]
-        d["visibility_pct"] = reading_below(rng, upper, lo)
+        limit = bands[band][1]
+        d["visibility_pct"] = low_visibility_reading(rng, band)
         if fast:
-            d["ground_speed_ms"] = grid(rng, limit + THRESHOLD_GAP, 12)
+            d["ground_speed_ms"] = grid(rng, limit + THRESHOLD_GAP, MAX_FAST_SPEED_MS)
         else:
             d["ground_speed_ms"] = min(d["ground_speed_ms"], float(rng.randint(1, int(limit))))
             d["cruise_speed_ms"] = min(d["cruise_speed_ms"], float(rng.randint(1, int(limit))))
     return apply
+
+
+def low_visibility_reading(rng: random.Random, band: int) -> float:
+    """A visibility reading inside speed band `band` (an index into expert.VISIBILITY_SPEED_LIMITS)."""
+    bands = _ex().VISIBILITY_SPEED_LIMITS
+    lo = bands[band - 1][0] if band else MIN_FOG_VISIBILITY_PCT
+    return reading_below(rng, bands[band][0], lo)
 
 
 def _event(kind: EventKind):
