@@ -20,6 +20,7 @@ from collections.abc import Callable
 
 from scenarios import expert
 from scenarios.mission_state import (
+    CEILINGS,
     MAX_FAST_SPEED_MS,
     MAX_ROOF_OVER_LIMIT_M,
     MIN_BUILDING_M,
@@ -107,17 +108,68 @@ def _roof(rng: random.Random, d: dict) -> bool:
     return True
 
 
+def _ceiling(rng: random.Random, d: dict) -> bool:
+    """A building ahead: the same roof under another of the generator's ceilings, on the other side of the climb.
+
+    Why: roof twins alone let a model learn "a tall roof -> Detour" without reading the ceiling (stage 13 said
+    Detour to 15 of 29 climbs under a 120 m ceiling over 70..100 m roofs).  Here only the ceiling explains it.
+    The new ceiling keeps the generator's bounds (THRESHOLD_GAP from the climb, at most MAX_ROOF_OVER_LIMIT_M
+    over it) and stays above the mission altitude, the waypoint and the UAV.
+    """
+    obs = d.get("obstacle")
+    if obs is None or obs["kind"] != ObstacleKind.BUILDING.value:
+        return False
+    height, margin = obs["height_m"], expert.CLIMB_MARGIN_M
+    climbs = height + margin <= d["ceiling_m"]
+    floor = max(d["mission_altitude_m"], -d["waypoint"]["z"], -d["position"]["z"])
+
+    def other_side(ceiling: float) -> bool:
+        limit = ceiling - margin
+        if climbs:
+            return limit + THRESHOLD_GAP <= height <= limit + MAX_ROOF_OVER_LIMIT_M
+        return height <= limit - THRESHOLD_GAP
+
+    options = [float(c) for c in CEILINGS if c >= floor and other_side(float(c))]
+    if not options:
+        return False
+    d["ceiling_m"] = rng.choice(options)
+    return True
+
+
+def _speed_band(rng: random.Random, d: dict) -> bool:
+    """Too fast in low visibility: visibility moved to another band, so Reduce speed names another speed.
+
+    The rule usually stays "slow"; only the commanded speed changes (see COMMAND_FLIPS).  Why: stage 13 copied
+    the visibility figure into the speed ("visibility 4 %" -> "Reduce speed to 4 m/s") instead of its band's.
+    """
+    bands = expert.VISIBILITY_SPEED_LIMITS
+    if Phase(d["phase"]) in _GROUNDED or expert.visibility_speed_limit(d["visibility_pct"]) is None:
+        return False
+    if d["ground_speed_ms"] <= expert.visibility_speed_limit(d["visibility_pct"]):
+        return False
+    band = next(i for i, (upper, _) in enumerate(bands) if d["visibility_pct"] < upper)
+    others = [i for i in range(len(bands)) if i != band and bands[i][1] < d["ground_speed_ms"]]
+    if not others:
+        return False
+    d["visibility_pct"] = low_visibility_reading(rng, rng.choice(others))
+    return True
+
+
 # The thresholded readings a twin may move, by name.
 FLIPS: dict[str, Callable[[random.Random, dict], bool]] = {
     "ground_speed": _ground_speed, "visibility": _visibility, "battery": _battery, "link": _link, "roof": _roof,
+    "ceiling": _ceiling, "speed_band": _speed_band,
 }
+# Flips kept when the expert's command changes under the same rule (a twin of any other flip must change the rule).
+COMMAND_FLIPS = frozenset({"speed_band"})
 
 
 def twin(state: MissionState, flip: str, rng: random.Random) -> MissionState | None:
     """`state` with the reading `flip` (a FLIPS key) moved across its threshold, or None.
 
     None when the reading has no threshold to cross in this state, the moved state is not valid, or the
-    expert still applies the same rule to it (the reading did not matter there).
+    expert still applies the same rule to it (the reading did not matter there; for COMMAND_FLIPS, the same
+    command).
     """
     d = state.model_dump(mode="json")
     if not FLIPS[flip](rng, d):
@@ -126,6 +178,7 @@ def twin(state: MissionState, flip: str, rng: random.Random) -> MissionState | N
         moved = MissionState.model_validate(d)
     except ValueError:
         return None
-    if expert.decide(moved).rule == expert.decide(state).rule:
+    before, after = expert.decide(state), expert.decide(moved)
+    if after.rule == before.rule and not (flip in COMMAND_FLIPS and after.command != before.command):
         return None
     return moved

@@ -87,7 +87,10 @@ class TwinMix:
     default_keep: float  # the same for any other rule
     other_keep: float  # rows without a twin, so the rules with no threshold are not forgotten
     rng: str  # the mix's random.Random seed
-    only_first: frozenset[str] = frozenset()  # rules whose rows get only their TWIN_FIRST twin, or none
+    only_first: frozenset[str] = frozenset()  # rules whose rows get only their first twin(s), or none
+    # The flips tried, in this order before the shuffle (twins and twins2 were written with these five).
+    flips: tuple[str, ...] = ("ground_speed", "visibility", "battery", "link", "roof")
+    first: dict[str, tuple[str, ...]] | None = None  # readings to move first per rule (None: TWIN_FIRST)
 
 
 # Readings to move first per source rule (its own comparison); the rest are tried after, in random order.
@@ -106,6 +109,18 @@ TWINS = TwinMix(keep={"slow": 0.35, "lost_link": 0.7, "stand_down": 0.7, "low_ba
 TWINS2 = TwinMix(keep={"slow": 0.35, "lost_link": 0.8, "stand_down": 0.8, "low_battery": 0.2,
                        "critical_battery": 0.3, "climb": 0.15, "detour": 0.3, "mission_end": 0.4},
                  default_keep=0.0, other_keep=0.15, rng="privswarm-sft13", only_first=frozenset({"climb", "detour"}))
+# Stage 14 (from stage 13, 93.10 %): its errors were Climb -> Detour (49 of 260: under a 120 m ceiling it
+# said Detour to 15 of 29 climbs over 70..100 m roofs, as if a tall roof alone decided) and Reduce speed at
+# the wrong speed (32 of 261: the visibility figure copied into the speed).  So: Climb and Detour rows paired
+# across the ceiling as well as the roof, and Reduce speed rows across the visibility band as well as the speed.
+# Detour rows are paired less often than Climb rows: a climb's twin is a detour, and the test split has three
+# climbs to a detour.
+TWINS3 = TwinMix(keep={"slow": 0.45, "lost_link": 0.8, "stand_down": 0.6, "low_battery": 0.2,
+                       "critical_battery": 0.3, "climb": 0.3, "detour": 0.2, "mission_end": 0.4},
+                 default_keep=0.0, other_keep=0.15, rng="privswarm-sft14", only_first=frozenset({"climb", "detour"}),
+                 flips=("ground_speed", "visibility", "battery", "link", "roof", "ceiling", "speed_band"),
+                 first={**{rule: (flip,) for rule, flip in TWIN_FIRST.items()}, "climb": ("ceiling", "roof"),
+                        "detour": ("ceiling", "roof"), "slow": ("speed_band", "ground_speed")})
 
 
 def _rows(path: Path) -> list[dict]:
@@ -221,22 +236,25 @@ def speed_band(seed0: Path, seed5: Path, seed6: Path) -> list[dict]:
     return keep
 
 
-def _twin_row(row: dict, rng: random.Random, only_first: frozenset[str] = frozenset()) -> dict | None:
+def _twin_row(row: dict, rng: random.Random, mix: TwinMix) -> dict | None:
     """`row`'s counterfactual twin as a dataset row, or None when no reading of its state has one."""
     from scenarios.captions import TRAIN_FAMILIES, render_caption
-    from scenarios.counterfactual import FLIPS, twin
+    from scenarios.counterfactual import twin
     from scenarios.expert import decide
     from scenarios.mission_state import MissionState
     from uav_node.commands import render, to_json
 
     state = MissionState.model_validate(row["state"])
     rule = decide(state).rule
-    order = [f for f in FLIPS if f != TWIN_FIRST.get(rule)]
+    first_by_rule = mix.first if mix.first is not None else {r: (f,) for r, f in TWIN_FIRST.items()}
+    first = list(first_by_rule.get(rule, ()))
+    order = [f for f in mix.flips if f not in first]
     rng.shuffle(order)
-    if rule in only_first:
+    if rule in mix.only_first:
         order = []
-    if rule in TWIN_FIRST:
-        order.insert(0, TWIN_FIRST[rule])
+    if len(first) > 1:  # a single first flip draws nothing, as when twins and twins2 were written
+        rng.shuffle(first)
+    order = first + order
     fam = next(f for f in TRAIN_FAMILIES if f.name == row["style"])
     for flip in order:
         moved = twin(state, flip, rng)
@@ -263,7 +281,7 @@ def twins(seed0: Path, seed5: Path, seed6: Path, mix: TwinMix = TWINS) -> list[d
             continue
         rule = decide(MissionState.model_validate(r["state"])).rule
         if rng.random() < mix.keep.get(rule, mix.default_keep):
-            t = _twin_row(r, rng, mix.only_first)
+            t = _twin_row(r, rng, mix)
             if t is not None and t["caption"] not in held:
                 keep.extend([r, t])
                 continue
@@ -284,27 +302,27 @@ def main() -> None:
     ap.add_argument("--seed6", type=Path, help="privswarm dataset generate --seed 6 --n 120000 --heldout 0 output")
     ap.add_argument("--eval", type=Path, help="the previous default's eval-mpc.json (weighted, fresh, seed2)")
     ap.add_argument("--mix", choices=("weighted", "fresh", "seed2", "seed3", "lowvis", "rules", "speedband",
-                                      "twins", "twins2"), required=True)
+                                      "twins", "twins2", "twins3"), required=True)
     ap.add_argument("--out", type=Path, required=True)
     a = ap.parse_args()
     sources = {"seed2": "seed2", "seed3": "seed3", "lowvis": "seed4", "rules": "seed5", "speedband": "seed6",
-               "twins": "seed6", "twins2": "seed6"}
+               "twins": "seed6", "twins2": "seed6", "twins3": "seed6"}
     source = sources.get(a.mix, "seed1")
     if getattr(a, source) is None:
         ap.error(f"--mix {a.mix} needs --{source}")
-    if a.eval is None and a.mix not in ("seed3", "lowvis", "rules", "speedband", "twins", "twins2"):
+    if a.eval is None and a.mix not in ("seed3", "lowvis", "rules", "speedband", "twins", "twins2", "twins3"):
         ap.error(f"--mix {a.mix} needs --eval")
     if a.mix == "seed3":
         rows = seed3_natural(a.seed0, a.seed3)
     elif a.mix == "lowvis":
         rows = seed4_low_visibility(a.seed0, a.seed4)
-    elif a.mix in ("speedband", "twins", "twins2"):
+    elif a.mix in ("speedband", "twins", "twins2", "twins3"):
         if a.seed5 is None:
             ap.error(f"--mix {a.mix} needs --seed5 too")
         if a.mix == "speedband":
             rows = speed_band(a.seed0, a.seed5, a.seed6)
         else:
-            rows = twins(a.seed0, a.seed5, a.seed6, TWINS if a.mix == "twins" else TWINS2)
+            rows = twins(a.seed0, a.seed5, a.seed6, {"twins": TWINS, "twins2": TWINS2, "twins3": TWINS3}[a.mix])
     elif a.mix == "rules":
         rows = seed5_rules(a.seed0, a.seed5)
     elif a.mix == "seed2":

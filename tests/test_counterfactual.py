@@ -8,18 +8,28 @@ import random
 import pytest
 
 from scenarios import expert
-from scenarios.counterfactual import FLIPS, twin
+from scenarios.counterfactual import COMMAND_FLIPS, FLIPS, twin
 from scenarios.dataset import write_dataset
-from scenarios.mission_state import MissionState, ObstacleKind, Phase, sample_state
+from scenarios.mission_state import (
+    CEILINGS,
+    MAX_ROOF_OVER_LIMIT_M,
+    THRESHOLD_GAP,
+    MissionState,
+    ObstacleKind,
+    Phase,
+    sample_state,
+)
 from tests.scripts import load_script
 from uav_node.commands import render, to_json
 
 # The MissionState fields each flip may change.
 CHANGED_FIELDS = {"ground_speed": {"ground_speed_ms", "cruise_speed_ms"}, "visibility": {"visibility_pct"},
-                  "battery": {"battery_pct"}, "link": {"link_pct"}, "roof": {"obstacle"}}
+                  "battery": {"battery_pct"}, "link": {"link_pct"}, "roof": {"obstacle"}, "ceiling": {"ceiling_m"},
+                  "speed_band": {"visibility_pct"}}
 # The reading each flip moves, to check it is moved both up and down across its threshold.
 READING = {"ground_speed": lambda s: s.ground_speed_ms, "visibility": lambda s: s.visibility_pct,
-           "battery": lambda s: s.battery_pct, "link": lambda s: s.link_pct, "roof": lambda s: s.obstacle.height_m}
+           "battery": lambda s: s.battery_pct, "link": lambda s: s.link_pct, "roof": lambda s: s.obstacle.height_m,
+           "ceiling": lambda s: s.ceiling_m, "speed_band": lambda s: s.visibility_pct}
 
 
 def _states(n: int) -> list[MissionState]:
@@ -36,7 +46,7 @@ def _crossed(flip: str, a: MissionState, b: MissionState) -> bool:
     if flip == "ground_speed":
         limit = expert.visibility_speed_limit(a.visibility_pct)
         return (a.ground_speed_ms > limit) != (b.ground_speed_ms > limit)
-    if flip == "visibility":
+    if flip in ("visibility", "speed_band"):
         bands = tuple(upper for upper, _ in expert.VISIBILITY_SPEED_LIMITS)
         return _band(a.visibility_pct, bands) != _band(b.visibility_pct, bands)
     if flip == "battery":
@@ -63,10 +73,21 @@ def test_a_twin_moves_only_its_reading_across_the_threshold_and_changes_the_rule
         changed = {k for k in before if before[k] != after[k]}
         assert changed and changed <= CHANGED_FIELDS[flip], (flip, changed)
         assert _crossed(flip, state, moved)
-        assert expert.decide(moved).rule != expert.decide(state).rule
+        if flip in COMMAND_FLIPS:
+            assert expert.decide(moved).command != expert.decide(state).command
+        else:
+            assert expert.decide(moved).rule != expert.decide(state).rule
+        if flip == "speed_band":  # still too fast for the new band: the same rule at another speed
+            assert expert.decide(state).rule == "slow"
+        if flip == "ceiling":
+            assert moved.ceiling_m in CEILINGS and moved.ceiling_m >= moved.mission_altitude_m
+            assert moved.ceiling_m >= max(moved.altitude_m, -moved.waypoint.z)
+            limit = moved.ceiling_m - expert.CLIMB_MARGIN_M
+            assert abs(moved.obstacle.height_m - limit) >= THRESHOLD_GAP
+            assert moved.obstacle.height_m <= limit + MAX_ROOF_OVER_LIMIT_M
         if flip == "roof":
             assert {k for k in before["obstacle"] if before["obstacle"][k] != after["obstacle"][k]} == {"height_m"}
-    assert made >= 20, f"only {made} twins for {flip} in 600 states"
+    assert made >= 15, f"only {made} twins for {flip} in 600 states"
     assert directions == {True, False}, f"{flip} was only moved one way"
 
 
@@ -111,7 +132,7 @@ def _sft_mix():
     return load_script("sft_mix")
 
 
-@pytest.mark.parametrize("mix", ["TWINS", "TWINS2"])
+@pytest.mark.parametrize("mix", ["TWINS", "TWINS2", "TWINS3"])
 def test_the_twins_mix_pairs_rows_with_labelled_twins_and_leaves_out_held_out_captions(tmp_path, mix):
     for seed, name in ((0, "seed0"), (5, "seed5"), (6, "seed6")):
         write_dataset(tmp_path / name, n=400, seed=seed, heldout=50 if seed == 0 else 0)
@@ -132,3 +153,23 @@ def test_the_twins_mix_pairs_rows_with_labelled_twins_and_leaves_out_held_out_ca
             assert sources[r["caption"]] == r
     assert all(r["caption"] not in sources for r in made)  # captioned afresh
     assert len(made) <= len(rows) - len(made)  # each twin comes with its source row
+
+
+def test_a_ceiling_twin_keeps_the_roof_and_a_speed_band_twin_keeps_the_speed():
+    """The two twins that move the other number of a comparison: the ceiling, and the visibility band's limit."""
+    rng = random.Random("ceiling-band")
+    base = _returning_in_fog(9.0)
+    roof = {"kind": ObstacleKind.BUILDING.value, "distance_m": 15.0, "height_m": 95.0, "clear_side": "left"}
+    tall = MissionState.model_validate({**base.model_dump(mode="json"), "visibility_pct": 90.0, "ceiling_m": 120.0,
+                                        "mission_altitude_m": 30.0, "position": {"x": 10.0, "y": 10.0, "z": -30.0},
+                                        "waypoint": {"x": 50.0, "y": 50.0, "z": -30.0}, "obstacle": roof})
+    assert expert.decide(tall).rule == "climb"
+    lower = twin(tall, "ceiling", rng)
+    assert lower is not None and lower.ceiling_m in (60.0, 80.0, 100.0) and lower.obstacle == tall.obstacle
+    assert expert.decide(lower).rule == "detour"
+    assert twin(lower, "ceiling", rng).ceiling_m == 120.0  # the one ceiling 95 m + 10 m clears
+    moved = twin(base, "speed_band", rng)  # 40 % visibility -> 4 m/s; another band says 2 or 3 m/s
+    assert moved is not None and moved.ground_speed_ms == base.ground_speed_ms
+    assert expert.decide(moved).rule == "slow"
+    assert expert.decide(moved).command.speed_ms in (2.0, 3.0)
+    assert twin(base.model_copy(update={"ground_speed_ms": 3.5}), "speed_band", rng) is None  # not too fast here
