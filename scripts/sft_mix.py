@@ -38,6 +38,10 @@ writes them, so a stage can be rerun from the same generator output:
             home, and the stage-9 model answered Reduce speed to every such return caption it was probed with), each
             low-visibility row above the limit with probability SPEEDBAND_ABOVE_KEEP and each other row with
             probability SPEEDBAND_OTHER_KEEP; shuffled with random.Random("privswarm-sft11")
+  twins     counterfactual twins (`scenarios/counterfactual.py`): rows of seed 5's and seed 6's train splits
+  twins2    (seed 7's for twins4) without seed 0's val/test/heldout captions, each paired by its expert rule
+  twins3    with a copy whose one thresholded reading moved across its threshold, relabelled and captioned
+  twins4    afresh, plus a share of unpaired rows; TWINS .. TWINS4 below say which rows and why
 
 Each mix is written as DIR/train.jsonl plus seed 0's val.jsonl (early stopping on the same rows every stage).
 
@@ -121,6 +125,11 @@ TWINS3 = TwinMix(keep={"slow": 0.45, "lost_link": 0.8, "stand_down": 0.6, "low_b
                  flips=("ground_speed", "visibility", "battery", "link", "roof", "ceiling", "speed_band"),
                  first={**{rule: (flip,) for rule, flip in TWIN_FIRST.items()}, "climb": ("ceiling", "roof"),
                         "detour": ("ceiling", "roof"), "slow": ("speed_band", "ground_speed")})
+# Stage 15 (from stage 14, 93.70 %): the twins3 pairs on rows of a generator output no stage saw (seed 7), with
+# Detour rows paired as often as Climb rows again (stage 14: Climb 81.2 -> 89.2 %, but Detour 85.3 -> 82.5 %).
+TWINS4 = TwinMix(keep={**TWINS3.keep, "detour": 0.3}, default_keep=0.0, other_keep=0.15, rng="privswarm-sft15",
+                 only_first=TWINS3.only_first, flips=TWINS3.flips, first=TWINS3.first)
+TWIN_MIXES = {"twins": TWINS, "twins2": TWINS2, "twins3": TWINS3, "twins4": TWINS4}
 
 
 def _rows(path: Path) -> list[dict]:
@@ -269,14 +278,14 @@ def _twin_row(row: dict, rng: random.Random, mix: TwinMix) -> dict | None:
     return None
 
 
-def twins(seed0: Path, seed5: Path, seed6: Path, mix: TwinMix = TWINS) -> list[dict]:
+def twins(seed0: Path, sources: list[Path], mix: TwinMix = TWINS) -> list[dict]:
     from scenarios.expert import decide
     from scenarios.mission_state import MissionState
 
     held = _held_out(seed0)
     rng = random.Random(mix.rng)
     keep = []
-    for r in _rows(seed5 / "train.jsonl") + _rows(seed6 / "train.jsonl"):
+    for r in [row for source in sources for row in _rows(source / "train.jsonl")]:
         if r["caption"] in held:
             continue
         rule = decide(MissionState.model_validate(r["state"])).rule
@@ -300,29 +309,32 @@ def main() -> None:
     ap.add_argument("--seed4", type=Path, help="privswarm dataset generate --seed 4 --n 120000 --heldout 0 output")
     ap.add_argument("--seed5", type=Path, help="privswarm dataset generate --seed 5 --n 120000 --heldout 0 output")
     ap.add_argument("--seed6", type=Path, help="privswarm dataset generate --seed 6 --n 120000 --heldout 0 output")
+    ap.add_argument("--seed7", type=Path, help="privswarm dataset generate --seed 7 --n 120000 --heldout 0 output")
     ap.add_argument("--eval", type=Path, help="the previous default's eval-mpc.json (weighted, fresh, seed2)")
     ap.add_argument("--mix", choices=("weighted", "fresh", "seed2", "seed3", "lowvis", "rules", "speedband",
-                                      "twins", "twins2", "twins3"), required=True)
+                                      "twins", "twins2", "twins3", "twins4"), required=True)
     ap.add_argument("--out", type=Path, required=True)
     a = ap.parse_args()
     sources = {"seed2": "seed2", "seed3": "seed3", "lowvis": "seed4", "rules": "seed5", "speedband": "seed6",
-               "twins": "seed6", "twins2": "seed6", "twins3": "seed6"}
+               "twins": "seed6", "twins2": "seed6", "twins3": "seed6", "twins4": "seed7"}
     source = sources.get(a.mix, "seed1")
     if getattr(a, source) is None:
         ap.error(f"--mix {a.mix} needs --{source}")
-    if a.eval is None and a.mix not in ("seed3", "lowvis", "rules", "speedband", "twins", "twins2", "twins3"):
+    if a.eval is None and a.mix not in ("seed3", "lowvis", "rules", "speedband", *TWIN_MIXES):
         ap.error(f"--mix {a.mix} needs --eval")
     if a.mix == "seed3":
         rows = seed3_natural(a.seed0, a.seed3)
     elif a.mix == "lowvis":
         rows = seed4_low_visibility(a.seed0, a.seed4)
+    elif a.mix == "twins4":
+        rows = twins(a.seed0, [a.seed7], TWINS4)
     elif a.mix in ("speedband", "twins", "twins2", "twins3"):
         if a.seed5 is None:
             ap.error(f"--mix {a.mix} needs --seed5 too")
         if a.mix == "speedband":
             rows = speed_band(a.seed0, a.seed5, a.seed6)
         else:
-            rows = twins(a.seed0, a.seed5, a.seed6, {"twins": TWINS, "twins2": TWINS2, "twins3": TWINS3}[a.mix])
+            rows = twins(a.seed0, [a.seed5, a.seed6], TWIN_MIXES[a.mix])
     elif a.mix == "rules":
         rows = seed5_rules(a.seed0, a.seed5)
     elif a.mix == "seed2":

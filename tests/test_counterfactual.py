@@ -132,12 +132,12 @@ def _sft_mix():
     return load_script("sft_mix")
 
 
-@pytest.mark.parametrize("mix", ["TWINS", "TWINS2", "TWINS3"])
+@pytest.mark.parametrize("mix", ["TWINS", "TWINS2", "TWINS3", "TWINS4"])
 def test_the_twins_mix_pairs_rows_with_labelled_twins_and_leaves_out_held_out_captions(tmp_path, mix):
     for seed, name in ((0, "seed0"), (5, "seed5"), (6, "seed6")):
         write_dataset(tmp_path / name, n=400, seed=seed, heldout=50 if seed == 0 else 0)
     sft_mix = _sft_mix()
-    rows = sft_mix.twins(tmp_path / "seed0", tmp_path / "seed5", tmp_path / "seed6", getattr(sft_mix, mix))
+    rows = sft_mix.twins(tmp_path / "seed0", [tmp_path / "seed5", tmp_path / "seed6"], getattr(sft_mix, mix))
     held = {json.loads(line)["caption"] for s in ("val", "test", "heldout")
             for line in (tmp_path / "seed0" / f"{s}.jsonl").read_text().splitlines()}
     sources = {r["caption"]: r for s in ("seed5", "seed6")
