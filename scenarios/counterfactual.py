@@ -10,7 +10,9 @@ the other command: a minimal pair, as in counterfactual data augmentation.
 
 Moved readings use the generator's own sampling rules and bounds (`scenarios.mission_state`): percent readings on
 the caption grid up to their threshold, speeds and heights THRESHOLD_GAP clear of theirs.  A twin is
-kept only when it is a valid state and the expert's rule for it differs from the source's.
+kept only when it is a valid state and the expert's rule for it differs from the source's (for
+COMMAND_FLIPS, its command).  Two flips move the other number of a comparison: the ceiling a roof is
+compared with, and the visibility band whose limit names the Reduce speed command's speed.
 """
 
 from __future__ import annotations
@@ -143,9 +145,8 @@ def _speed_band(rng: random.Random, d: dict) -> bool:
     the visibility figure into the speed ("visibility 4 %" -> "Reduce speed to 4 m/s") instead of its band's.
     """
     bands = expert.VISIBILITY_SPEED_LIMITS
-    if Phase(d["phase"]) in _GROUNDED or expert.visibility_speed_limit(d["visibility_pct"]) is None:
-        return False
-    if d["ground_speed_ms"] <= expert.visibility_speed_limit(d["visibility_pct"]):
+    limit = expert.visibility_speed_limit(d["visibility_pct"])
+    if Phase(d["phase"]) in _GROUNDED or limit is None or d["ground_speed_ms"] <= limit:
         return False
     band = next(i for i, (upper, _) in enumerate(bands) if d["visibility_pct"] < upper)
     others = [i for i in range(len(bands)) if i != band and bands[i][1] < d["ground_speed_ms"]]
