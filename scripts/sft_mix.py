@@ -39,9 +39,10 @@ writes them, so a stage can be rerun from the same generator output:
             low-visibility row above the limit with probability SPEEDBAND_ABOVE_KEEP and each other row with
             probability SPEEDBAND_OTHER_KEEP; shuffled with random.Random("privswarm-sft11")
   twins     counterfactual twins (`scenarios/counterfactual.py`): rows of seed 5's and seed 6's train splits
-  twins2    (seed 7's for twins4) without seed 0's val/test/heldout captions, each paired by its expert rule
-  twins3    with a copy whose one thresholded reading moved across its threshold, relabelled and captioned
-  twins4    afresh, plus a share of unpaired rows; TWINS .. TWINS4 below say which rows and why
+  twins2    (seed 7's for twins4, seed 8's for twins5) without seed 0's val/test/heldout captions, each paired by its
+  twins3    expert rule with a copy whose one thresholded reading moved across its threshold, relabelled and
+  twins4    captioned afresh, plus a share of unpaired rows; TWINS .. TWINS5 below say which rows and why
+  twins5
 
 Each mix is written as DIR/train.jsonl plus seed 0's val.jsonl (early stopping on the same rows every stage).
 
@@ -129,7 +130,15 @@ TWINS3 = TwinMix(keep={"slow": 0.45, "lost_link": 0.8, "stand_down": 0.6, "low_b
 # Detour rows paired as often as Climb rows again (stage 14: Climb 81.2 -> 89.2 %, but Detour 85.3 -> 82.5 %).
 TWINS4 = TwinMix(keep={**TWINS3.keep, "detour": 0.3}, default_keep=0.0, other_keep=0.15, rng="privswarm-sft15",
                  only_first=TWINS3.only_first, flips=TWINS3.flips, first=TWINS3.first)
-TWIN_MIXES = {"twins": TWINS, "twins2": TWINS2, "twins3": TWINS3, "twins4": TWINS4}
+# Stage 17 (from stage 16, 93.97 %): Lost link is its weakest rule (66.2 %); 16 of its 22 test errors follow a
+# task the caption names (Inspect, Hold, Form, Orbit) although the link is below LOST_LINK_PCT. The lost-link
+# rows' own twins move the link up; here the task rows are paired too, with the link moved down, so the same
+# tasking caption is seen on both sides of the threshold. On a new generator output (seed 8).
+_TASK_RULES = ("inspect", "orbit", "hold", "formation")
+TWINS5 = TwinMix(keep={**TWINS4.keep, **{rule: 0.12 for rule in _TASK_RULES}}, default_keep=0.0, other_keep=0.15,
+                 rng="privswarm-sft17", only_first=TWINS4.only_first | frozenset(_TASK_RULES), flips=TWINS4.flips,
+                 first={**TWINS4.first, **{rule: ("link",) for rule in _TASK_RULES}})
+TWIN_MIXES = {"twins": TWINS, "twins2": TWINS2, "twins3": TWINS3, "twins4": TWINS4, "twins5": TWINS5}
 
 
 def _rows(path: Path) -> list[dict]:
@@ -310,13 +319,14 @@ def main() -> None:
     ap.add_argument("--seed5", type=Path, help="privswarm dataset generate --seed 5 --n 120000 --heldout 0 output")
     ap.add_argument("--seed6", type=Path, help="privswarm dataset generate --seed 6 --n 120000 --heldout 0 output")
     ap.add_argument("--seed7", type=Path, help="privswarm dataset generate --seed 7 --n 120000 --heldout 0 output")
+    ap.add_argument("--seed8", type=Path, help="privswarm dataset generate --seed 8 --n 120000 --heldout 0 output")
     ap.add_argument("--eval", type=Path, help="the previous default's eval-mpc.json (weighted, fresh, seed2)")
     ap.add_argument("--mix", choices=("weighted", "fresh", "seed2", "seed3", "lowvis", "rules", "speedband",
-                                      "twins", "twins2", "twins3", "twins4"), required=True)
+                                      *TWIN_MIXES), required=True)
     ap.add_argument("--out", type=Path, required=True)
     a = ap.parse_args()
     sources = {"seed2": "seed2", "seed3": "seed3", "lowvis": "seed4", "rules": "seed5", "speedband": "seed6",
-               "twins": "seed6", "twins2": "seed6", "twins3": "seed6", "twins4": "seed7"}
+               "twins": "seed6", "twins2": "seed6", "twins3": "seed6", "twins4": "seed7", "twins5": "seed8"}
     source = sources.get(a.mix, "seed1")
     if getattr(a, source) is None:
         ap.error(f"--mix {a.mix} needs --{source}")
@@ -326,8 +336,8 @@ def main() -> None:
         rows = seed3_natural(a.seed0, a.seed3)
     elif a.mix == "lowvis":
         rows = seed4_low_visibility(a.seed0, a.seed4)
-    elif a.mix == "twins4":
-        rows = twins(a.seed0, [a.seed7], TWINS4)
+    elif a.mix in ("twins4", "twins5"):
+        rows = twins(a.seed0, [getattr(a, source)], TWIN_MIXES[a.mix])
     elif a.mix in ("speedband", "twins", "twins2", "twins3"):
         if a.seed5 is None:
             ap.error(f"--mix {a.mix} needs --seed5 too")

@@ -132,7 +132,7 @@ def _sft_mix():
     return load_script("sft_mix")
 
 
-@pytest.mark.parametrize("mix", ["TWINS", "TWINS2", "TWINS3", "TWINS4"])
+@pytest.mark.parametrize("mix", ["TWINS", "TWINS2", "TWINS3", "TWINS4", "TWINS5"])
 def test_the_twins_mix_pairs_rows_with_labelled_twins_and_leaves_out_held_out_captions(tmp_path, mix):
     for seed, name in ((0, "seed0"), (5, "seed5"), (6, "seed6")):
         write_dataset(tmp_path / name, n=400, seed=seed, heldout=50 if seed == 0 else 0)
