@@ -46,6 +46,14 @@ SIM_DURATION_S = 3600.0  # the simulator's own limit; the nodes end the mission 
 GENERATION_TIMEOUT_S = 600.0  # per secure call (uav_node.node PartySettings.timeout_s)
 OP_TIMEOUT_S = 60.0  # parties' per-op peer timeout: a dead party fails its batch within this
 POLL_S = 0.5
+UAV_NODE_NICE = 10
+"""How much lower the UAV nodes' CPU priority is than the parties' and the simulator's (nice).  Onboard, each
+node has a computer of its own; on this one-machine demo the nodes share the cores with the three parties, and
+at 16 UAVs their background work (checking every peer's signed beacon at 4 Hz, MAVLink telemetry) took about
+0.7 of a core (/proc CPU times of urban-16 at f8f8c84: 4.6 % per node, 3.1 % of it the beacon link), which
+slowed the MPC, the decision cycle's critical path.  At nice 10 a node still gets the CPU whenever the parties
+wait on the network; the simulator keeps the default priority, since it must keep up with real time.  Measured
+over urban-16's first ~600 s wall: decision cycle median 156.9 s at nice 0, 70.0 s at nice 10."""
 
 
 class DemoError(RuntimeError):
@@ -310,7 +318,7 @@ def run_mission(settings: DemoSettings, run_dir: Path, work: Path, *, seed: int 
         nodes = [f"uav-{i}" for i in range(n)]
         for i in range(n):
             sup.start(nodes[i], [script("uav-node"), "run", "--uav-id", str(i), "--config", str(work / "node.json")],
-                      logs / f"uav-node-{i}.log")
+                      logs / f"uav-node-{i}.log", nice=UAV_NODE_NICE)
         offsets = dict.fromkeys(range(n), 0)
         title = f"{scenario.name}: {n} UAVs, {settings.source} commands (seed {seed})"
         with Progress(n, title, settings.progress) as progress:
@@ -364,7 +372,8 @@ def run_mission(settings: DemoSettings, run_dir: Path, work: Path, *, seed: int 
             message = "every node stopped, but not every mission ended (a cycle or wall limit)"
     procs = {name: {"pid": c.proc.pid, "exit": c.describe_exit(), "returncode": c.returncode, "cpu_s": c.cpu_s,
                     "peak_rss_mb": None if c.peak_rss_mb is None else round(c.peak_rss_mb, 1),
-                    "wall_s": None if c.wall_s is None else round(c.wall_s, 2), "stopped_by_demo": c.stopped_by_us}
+                    "wall_s": None if c.wall_s is None else round(c.wall_s, 2), "stopped_by_demo": c.stopped_by_us,
+                    "nice": c.nice}
              for name, c in sup.children.items()}
     run = MissionRun(run_dir, settings.scenario, n, seed, time.monotonic() - started, ended, message, procs)
     (run_dir / "run.json").write_text(json.dumps(run.as_dict(), indent=1))

@@ -18,7 +18,7 @@ import os
 import signal
 import subprocess
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -29,6 +29,15 @@ PR_SET_PDEATHSIG = 1  # linux/prctl.h
 def _die_with_parent() -> None:  # runs in the child between fork and exec
     with contextlib.suppress(Exception):
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+
+
+def _child_setup(nice: int) -> Callable[[], None]:
+    """What runs in the child between fork and exec: die with the demo, then lower the CPU priority by `nice`."""
+    def setup() -> None:
+        _die_with_parent()
+        if nice:
+            os.nice(nice)
+    return setup
 
 
 def _vm_hwm_mb(pid: int) -> float | None:
@@ -57,6 +66,7 @@ class Child:
     peak_rss_mb: float | None = None  # the highest VmHWM seen (the process's own peak resident set)
     wall_s: float | None = None
     stopped_by_us: bool = False
+    nice: int = 0  # how much lower than the demo's its CPU priority is
 
     @property
     def running(self) -> bool:
@@ -88,15 +98,18 @@ class Supervisor:
         tmp.replace(self.pid_file)
 
     def start(self, name: str, command: list[str], log_path: Path, cwd: Path | None = None,
-              env: dict[str, str] | None = None) -> Child:
+              env: dict[str, str] | None = None, nice: int = 0) -> Child:
+        """Start `command` as `name`, its output to log_path; `nice` > 0 runs it at a lower CPU priority."""
+        if nice < 0:
+            raise ValueError("a child can only be started at a lower CPU priority (nice >= 0)")
         if name in self.children and self.children[name].running:
             raise RuntimeError(f"{name} is already running")
         log_path.parent.mkdir(parents=True, exist_ok=True)
         with open(log_path, "ab") as log:
             proc = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=log, stderr=log, cwd=cwd,
-                                    env={**self.env, **(env or {})}, preexec_fn=_die_with_parent,
+                                    env={**self.env, **(env or {})}, preexec_fn=_child_setup(nice),
                                     start_new_session=True)  # Ctrl-C reaches the demo only; it stops the rest
-        child = Child(name, command, log_path, proc, time.monotonic())
+        child = Child(name, command, log_path, proc, time.monotonic(), nice=nice)
         self.children[name] = child
         self._write_pids()
         return child

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from scenarios.demo import UAV_NODE_NICE
 from scenarios.mission_metrics import (
     _jsonl,
     formation_metrics,
@@ -68,6 +69,8 @@ def test_short_secure_mission_writes_a_consistent_report(tmp_path):
                           "uav-1"}
     assert not [n for n, p in procs.items() if _alive(p["pid"])]
     assert all(p["cpu_s"] > 0 and p["peak_rss_mb"] > 10 for p in procs.values()), procs
+    assert {n: p["nice"] for n, p in procs.items()} == {n: UAV_NODE_NICE if n.startswith("uav-") else 0
+                                                          for n in procs}
 
     # Two cycles per node, each through the secure path, each joined with the parties' batch records.
     assert m["cycles"] == len(rows) == 4
