@@ -309,7 +309,10 @@ def run_mission(settings: DemoSettings, run_dir: Path, work: Path, *, seed: int 
             "log_dir": str(uav_logs), "mavlink": {"base_port": mav}, "swarm": {"base_port": free_udp_base(n)},
             "mission": {"survey_dwell_s": settings.survey_dwell_s, "duration_s": settings.mission_duration_s},
             "stop": {"on_mission_end": True, "max_cycles": settings.max_cycles, "max_wall_s": settings.max_wall_s},
-            "on_shutdown": "land",
+            # a node stopped before its mission ended (--max-cycles, --max-wall, Ctrl-C) holds where it is: a
+            # shutdown landing is not the guard's, and at urban-16's 600 s limit three UAVs holding in formation
+            # over building1 landed on its roof and fell off it (6 contacts)
+            "on_shutdown": "hold",
         }
         if secure:
             node_cfg["parties"] = {"deployment": "demo", "addresses": addresses, "timeout_s": GENERATION_TIMEOUT_S,
