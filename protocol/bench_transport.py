@@ -15,6 +15,9 @@ same run under the same machine load.
                Each call is timed at party 0 (send to party 2, wait for party
                1's frame), so one figure is one multiplication round trip
                through all three processes, Python and framing included.
+               Each party also measures its process CPU time (all threads)
+               over the N calls: the sum over the parties per round is what a
+               round costs the machine, whatever the network's latency.
   throughput:  parties 0 and 1 only.  Party 0 sends N frames of one size back
                to back, party 1 answers a 1-byte frame after the last;
                MiB/s = N * size / (first send .. answer).  Over ZenohTransport
@@ -90,13 +93,15 @@ def _mul_latency_program(party, n: int, warmup: int) -> dict:
         before = party.meter.snapshot()
         times = []
         z = None
+        cpu_start = time.process_time()  # every thread of the process: Python, zenoh's tx/rx, callbacks
         for _ in range(n):
             start = time.perf_counter()
             z = fn()
             times.append(time.perf_counter() - start)
+        cpu_s = time.process_time() - cpu_start
         after = party.meter.snapshot()
         got = float(decode(io.reveal(z), z.frac)[0])
-        out[name] = {"times_s": times, "rounds": (after.rounds - before.rounds) / n,
+        out[name] = {"times_s": times, "rounds": (after.rounds - before.rounds) / n, "cpu_s_per_op": cpu_s / n,
                      "abs_error": abs(got - float(xv[0] * yv[0]))}
     return out
 
@@ -202,8 +207,9 @@ def _transport_party(spec: dict, stack: contextlib.ExitStack) -> dict:
         latency[link] = run_party(session, DEPLOYMENT, bytes.fromhex(spec["sid_mul"][link]), party,
                                   _mul_latency_program, settings["mul_n"], settings["mul_warmup"],
                                   presence=presence, timeout_s=60.0)
+    cpu = {link: {key: got["cpu_s_per_op"] for key, got in ops.items()} for link, ops in latency.items()}
     if party == 2:
-        return {}
+        return {"latency_cpu": cpu}
 
     transports = {}
     for link in LINKS:
@@ -230,8 +236,9 @@ def _transport_party(spec: dict, stack: contextlib.ExitStack) -> dict:
                 else:
                     _zenoh_receiver(transports[kind], size, n)
     if party == 1:
-        return {}
-    return {"latency": latency, "seconds": {k: {str(s): v for s, v in d.items()} for k, d in seconds.items()}}
+        return {"latency_cpu": cpu}
+    return {"latency": latency, "latency_cpu": cpu,
+            "seconds": {k: {str(s): v for s, v in d.items()} for k, d in seconds.items()}}
 
 
 # -- the benchmark --------------------------------------------------------------------
@@ -276,16 +283,20 @@ def run_transport_benchmark(json_path: Path | None = None, quick: bool = False) 
         results = run_party_processes("protocol.bench_transport:_transport_party",
                                       [{**common, "party": i} for i in range(3)], Path(tmp))
     measured = results[0]
+    cpu_by_party = [r["latency_cpu"] for r in results]
 
     secure_mul = []
     for link in LINKS:
         for key, label in MUL_OPS:
             got = measured["latency"][link][key]
             us = sorted(t * 1e6 for t in got["times_s"])
+            cpu_us = [c[link][key] * 1e6 for c in cpu_by_party]
             secure_mul.append({
                 "link": link, "op": label, "rounds": got["rounds"], "n": len(us), "warmup": settings["mul_warmup"],
                 "median_us": statistics.median(us), "p99_us": _percentile(us, 0.99),
                 "mean_us": statistics.fmean(us), "min_us": us[0], "abs_error": got["abs_error"],
+                "cpu_us_per_op_by_party": cpu_us,
+                "cpu_us_per_round_all_parties": sum(cpu_us) / got["rounds"],
             })
 
     throughput = []
@@ -335,12 +346,15 @@ def _print_table(report: dict) -> None:
     print(f"         {m['transport']}")
     print(f"\nsecure multiplication of 1-element shares, 3 processes, timed at party 0 "
           f"({s['mul_n']} back to back after {s['mul_warmup']} warm-up)")
-    header = f"{'link':5s} {'op':16s} {'rounds':>6s} {'median us':>10s} {'p99 us':>9s} {'mean us':>9s} {'min us':>8s}"
+    header = (f"{'link':5s} {'op':16s} {'rounds':>6s} {'median us':>10s} {'p99 us':>9s} {'mean us':>9s} "
+              f"{'min us':>8s} {'CPU us/round (3 parties)':>25s}")
     print(header)
     print("-" * len(header))
     for r in report["secure_mul"]:
         print(f"{r['link']:5s} {r['op']:16s} {r['rounds']:6.0f} {r['median_us']:10.1f} {r['p99_us']:9.1f} "
-              f"{r['mean_us']:9.1f} {r['min_us']:8.1f}")
+              f"{r['mean_us']:9.1f} {r['min_us']:8.1f} {r['cpu_us_per_round_all_parties']:25.1f}")
+    print("  CPU us/round: process time of the three party processes (every thread: Python, zenoh's tx/rx, "
+          "callbacks),\n  summed, per round: on C cores a round takes at least this / C of wall time")
     print(f"\nthroughput party 0 -> party 1 (frames back to back until answered; median of {s['trials']} "
           "interleaved trials)")
     header = (f"{'size':>7s} {'frames':>6s} {'zenoh TLS MiB/s':>16s} {'zenoh TCP MiB/s':>16s} "

@@ -52,6 +52,8 @@ def test_bench_transport_quick(tmp_path):
         assert r["n"] > 0 and 0 < r["min_us"] <= r["median_us"] <= r["p99_us"]
         assert r["rounds"] == (1 if r["op"] == "mul (no trunc)" else 2)
         assert r["abs_error"] < 1e-3
+        assert len(r["cpu_us_per_op_by_party"]) == 3 and all(c > 0 for c in r["cpu_us_per_op_by_party"])
+        assert r["cpu_us_per_round_all_parties"] == pytest.approx(sum(r["cpu_us_per_op_by_party"]) / r["rounds"])
     assert [r["size_bytes"] for r in report["throughput"]] == [1024, 64 * 1024, 1024 * 1024, 16 * 1024 * 1024]
     for r in report["throughput"]:
         for key in ("zenoh_tls_mib_s", "zenoh_tcp_mib_s", "plain_tcp_mib_s", "tls_over_plain", "tcp_over_plain"):
