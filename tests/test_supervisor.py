@@ -9,6 +9,8 @@ import pytest
 
 from scenarios.supervisor import Supervisor
 
+MAX_NICE = 19  # the kernel caps niceness here (a test run already at nice 19 cannot go lower)
+
 
 def _nice_of(pid: int) -> int:
     """The niceness the kernel reports for pid (field 19 of /proc/<pid>/stat)."""
@@ -22,7 +24,7 @@ def test_a_child_runs_at_the_priority_it_was_started_with(tmp_path, nice):
     try:
         child = sup.start("sleeper", [sys.executable, "-c", "import time; time.sleep(30)"], tmp_path / "log",
                           nice=nice)
-        assert _nice_of(child.proc.pid) == os.nice(0) + nice
+        assert _nice_of(child.proc.pid) == min(os.nice(0) + nice, MAX_NICE)
         assert child.nice == nice
     finally:
         sup.close()
