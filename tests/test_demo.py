@@ -72,6 +72,11 @@ def test_short_secure_mission_writes_a_consistent_report(tmp_path):
     assert {n: p["nice"] for n, p in procs.items()} == {n: UAV_NODE_NICE if n.startswith("uav-") else 0
                                                           for n in procs}
 
+    # Stopped by --max-cycles before its mission ended, an airborne node told its UAV to hold, not to land.
+    ends = [r for u in range(2) for r in _jsonl(run_dir / "uav-logs" / f"uav-{u}.jsonl") if r["type"] == "end"]
+    assert len(ends) == 2 and all(e["on_shutdown"] in ([], ["hold:ACCEPTED"]) for e in ends), ends
+    assert any(e["on_shutdown"] for e in ends), ends
+
     # Two cycles per node, each through the secure path, each joined with the parties' batch records.
     assert m["cycles"] == len(rows) == 4
     assert m["every_cycle_parsed_or_refused_with_reason"]
