@@ -184,6 +184,7 @@ def test_safe_reroute_avoids_the_zone_and_reaches_the_target():
     plan = approve("Reroute around no-fly zone NFZ-2 to (90, 90, -25)", formation=None)
     pts = np.vstack([[10, 10, -25], plan.points()])
     np.testing.assert_allclose(pts[-1], [90, 90, -25])
+    assert not plan.formation_body  # alone: flown waypoint by waypoint
     assert _min_dist_to_zone(pts, ZONE) >= gd.NFZ_PLAN_MARGIN_M - 1e-6
     # In formation the target is the formation's reference point: this member ends at its slot around it.
     plan = approve("Reroute around no-fly zone NFZ-2 to (90, 90, -25)")
@@ -361,7 +362,7 @@ def test_a_formation_reroutes_as_one_body_round_the_zone():
         others = {j: tuple(p) for j, p in start.items() if j != k}
         plan = gd.evaluate("Reroute around no-fly zone NFZ-1 to (75, 45, -25)",
                            gd.GuardContext.from_scenario(sc, me, others))
-        assert plan.approved, plan
+        assert plan.approved and plan.formation_body, plan  # the node flies it in time (uav_node.tracking)
         paths[k] = np.vstack([start[k], plan.points()])
         np.testing.assert_allclose(paths[k][-1], geo.formation_target((75, 45, -25), layout, 4, k))
         assert _min_dist_to_zone(paths[k], zone) >= gd.NFZ_PLAN_MARGIN_M - 0.05

@@ -300,6 +300,9 @@ class Plan:
     hold_s: float | None = None
     orbit: OrbitSpec | None = None
     resume_leg: bool = False  # climb, detour, slow down: carry on with the mission leg afterwards
+    # Flown by the formation as one body (a reroute in formation: every member the same path plus its slot
+    # offset): the node flies it as a trajectory in time (uav_node.tracking), so the members keep their slots.
+    formation_body: bool = False
     approved: bool = True
 
     def points(self) -> np.ndarray:
@@ -602,7 +605,7 @@ def _reroute(cmd: c.Reroute, ctx: GuardContext, pos: np.ndarray) -> Plan:
     _check(ctx, mine[None, :], separation=False)
     path = _formation_around(ctx, pos, target)
     _check(ctx, np.vstack([pos, path]), slot_targets=slots)
-    return Plan(cmd, Action.GOTO, _wps(path, speed), speed_ms=speed)
+    return Plan(cmd, Action.GOTO, _wps(path, speed), speed_ms=speed, formation_body=True)
 
 
 def formation_offsets(layout: geo.FormationLayout, n: int) -> np.ndarray:

@@ -28,6 +28,8 @@ command's result (on PX4, as here, OFFBOARD engages only with a live setpoint st
 other command stops the stream first, so it cannot fight a hold, an RTL or a landing.
 `goto(speed=)` sends a velocity feed-forward of that magnitude towards the target (tapering
 within `speed` metres); the simulated vehicle takes its magnitude as the speed limit.
+`move_setpoint` moves the streamed position setpoint without a new mode change (a trajectory
+streamed to a vehicle already in OFFBOARD; `uav_node.tracking`).
 
 Frame conventions: positions are local NED metres (z down).  `takeoff(altitude)` puts the
 altitude in NAV_TAKEOFF's param7, which the simulated vehicle reads as metres above the local
@@ -260,6 +262,21 @@ class MavlinkClient:
     def goto(self, x: float, y: float, z: float, speed: float | None = None, yaw: float | None = None) -> MavResult:
         """Fly to NED (x, y, z) in OFFBOARD at up to `speed` m/s horizontally (vehicle default if None)."""
         return self._engage_offboard(_Offboard("position", (x, y, z), speed, yaw))
+
+    def move_setpoint(self, x: float, y: float, z: float, speed: float | None = None) -> bool:
+        """Move the streamed OFFBOARD position setpoint (sent at once, no mode change, no ACK: PX4's offboard
+        trajectory streaming).  False when no position setpoint is being streamed (a hold, an RTL or a landing
+        stopped it): then `goto` engages OFFBOARD again."""
+        values = (x, y, z) + ((speed,) if speed is not None else ())
+        if not all(math.isfinite(v) for v in values):
+            raise ValueError("setpoint values must be finite")
+        with self._lock:
+            sp = self._offboard
+            if sp is None or sp.kind != "position":
+                return False
+            self._offboard = _Offboard("position", (x, y, z), speed, sp.yaw)
+        self._send_setpoint()
+        return True
 
     def velocity(self, vx: float, vy: float, vz: float, yaw: float | None = None) -> MavResult:
         """Fly at a NED velocity in OFFBOARD until told otherwise."""

@@ -55,6 +55,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from command_model import DEFAULT_MODEL_DIR
 from uav_node import geometry as geo
+from uav_node import tracking
 
 log = logging.getLogger("privswarm.uav")
 
@@ -280,6 +281,7 @@ class Execution:
     results: list[str] = field(default_factory=list)
     yielding_to: int | None = None  # stopped on a leg for this UAV (see YIELD_RADIUS_M)
     yield_since: float | None = None
+    track: Any = None  # uav_node.tracking.PathTrack of a formation body's leg, flown in time
 
 
 def _dist(a, b) -> float:
@@ -379,7 +381,7 @@ class Executor:
                 ex.stage, ex.complete, ex.completed_at = "done", True, now
                 cur = self.active
                 if (cur is not None and cur.plan is not None and cur.stage == "legs" and not cur.complete
-                        and cur.failed is None):
+                        and cur.failed is None and cur.track is None):  # a tracked leg takes the cap next tick
                     w = cur.plan.waypoints[cur.index]  # re-send the leg being flown, at the capped speed
                     self._call(ex, f"goto[{cur.index}]",
                                lambda: self.client.goto(w.x, w.y, w.z, speed=self._speed(w.speed_ms)))
@@ -395,7 +397,12 @@ class Executor:
                 ex.stage = "takeoff"
             elif a is Action.GOTO:
                 ex.stage, ex.last_leg = "legs", len(wps) - 1
-                self._goto(ex, 0)
+                points = [(w.x, w.y, w.z) for w in wps]
+                if plan.formation_body and tracking.trackable(v.position, points):
+                    ex.track = tracking.PathTrack.start(v.position, points, v.t)
+                    self._track(ex, v, engage=True)
+                else:
+                    self._goto(ex, 0)
             elif a is Action.ORBIT:
                 o = plan.orbit
                 entry = next((k for k, w in enumerate(wps) if abs(math.hypot(w.x - o.x, w.y - o.y) - o.radius_m) < 0.05
@@ -481,8 +488,28 @@ class Executor:
             return True
         if ex.yielding_to is not None:
             ex.yielding_to = ex.yield_since = None
-            self._goto(ex, ex.index)  # clear: carry on with the leg
+            if ex.track is not None:  # clear: carry on with the leg (a tracked one from its reference)
+                self._track(ex, v, engage=True)
+            else:
+                self._goto(ex, ex.index)
         return False
+
+    def _track(self, ex: Execution, v, engage: bool = False) -> bool:
+        """Fly a formation body's leg in time (uav_node.tracking): move the reference on, stream the setpoint
+        leading it (`goto` to engage OFFBOARD first, or again after a stop); True once the end is reached."""
+        w = ex.plan.waypoints[-1]
+        speed = self._speed(w.speed_ms if w.speed_ms is not None else ex.plan.speed_ms)
+        speed = speed if speed is not None else tracking.DEFAULT_SPEED_MS
+        tr = ex.track
+        tr.advance(v.t, speed)
+        point, ahead, at_end = tr.setpoint(v.position)
+        ex.index = ahead
+        x, y, z = (float(q) for q in point)
+        limit = speed * tracking.CATCH_UP
+        if engage or not self.client.move_setpoint(x, y, z, speed=limit):
+            if not self._call(ex, f"goto[{ahead}]", lambda: self.client.goto(x, y, z, speed=limit)):
+                return False
+        return at_end and _dist(v.position, (w.x, w.y, w.z)) <= ARRIVE_TOLERANCE_M
 
     # -- the sequencing thread
     def tick(self) -> None:
@@ -505,6 +532,10 @@ class Executor:
                     done()
             elif ex.stage == "legs":
                 if self._give_way(ex, v):
+                    return
+                if ex.track is not None:
+                    if self._track(ex, v):
+                        done()
                     return
                 w = wps[ex.index]
                 last = ex.index >= ex.last_leg
