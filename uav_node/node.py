@@ -11,7 +11,8 @@ Every `period_s` (wall clock; a cycle that takes longer starts the next one at o
 5. the safety guard (`uav_node.guard.SafetyGuard`) -> a Plan, or a Refusal (the vehicle holds);
 6. execution over MAVLink (`Executor`): take-off (arming first), the plan's waypoints as
    offboard position setpoints one after the other (formation slots, detour and reroute
-   waypoints come from the guard's Plan), orbit (approach leg, then DO_ORBIT), hold, return
+   waypoints come from the guard's Plan; a formation's reroute is flown as a trajectory in time,
+   `uav_node.tracking`), orbit (approach leg, then DO_ORBIT), hold, return
    (the autopilot's RTL when the guard's return path is the direct one, else the guard's
    waypoints and a landing over the pad), land.
 
