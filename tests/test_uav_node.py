@@ -502,16 +502,6 @@ def test_in_flight_a_uav_stops_for_one_ahead_and_head_on_the_higher_index_gives_
         peers[0] = p
         ex.tick()
         assert ex.active.yielding_to is None
-    # Ahead but moving on as fast as this one means to fly (5 m/s): a formation member flying the same leg beside it.
-    peers[0] = peer(10.0 + YIELD_RADIUS_M - 1, 11.0, vx=5.0)
-    ex.tick()
-    assert ex.active.yielding_to is None
-    peers[0] = peer(10.0 + YIELD_RADIUS_M - 1, 11.0, vx=3.0)  # slower: the gap closes, stop
-    ex.tick()
-    assert ex.active.yielding_to == 0
-    peers[0] = peer(10.0 + YIELD_RADIUS_M + 1, 10.0)  # gone
-    ex.tick()
-    assert ex.active.yielding_to is None
     head_on = peer(13.0, 10.0, vx=-2.0)
     peers.clear()
     peers[2] = head_on

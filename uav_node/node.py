@@ -68,10 +68,7 @@ LINK_WINDOW = 10  # link quality = share of the last LINK_WINDOW source calls th
 STARTUP_TIMEOUT_S = 30.0
 # Right of way in flight (the guard judges a plan once, against where the others are then; formation members fly
 # their own paths, not synchronised): a UAV flying a leg stops while another is ahead of it (within YIELD_CONE_DEG
-# of its way) closer than YIELD_RADIUS_M, and carries on once it is clear; unless the other moves on ahead at least
-# as fast as this one means to fly (the gap closing by at most YIELD_HEAD_ON_MS): a formation member flying the
-# same leg beside it (in a secure urban-8 demo, a grid at 5 m spacing, members stopped up to 29 times a mission,
-# and the formation's spacing error reached 11 m in the windows of its formation legs).  Head-on (the other coming towards it
+# of its way) closer than YIELD_RADIUS_M, and carries on once it is clear.  Head-on (the other coming towards it
 # faster than YIELD_HEAD_ON_MS), only the higher index stops; so does a higher index converging on a lower one
 # within YIELD_RADIUS_M from any side.  Four-node urban-4 runs had a follower overtake its leader in a formation
 # reroute (the leader started late) and two followers cross to their slots while forming up: both collided.
@@ -457,7 +454,6 @@ class Executor:
         if self.peers is None:
             return None
         w = ex.plan.waypoints[ex.index]
-        speed = self._speed(w.speed_ms if w.speed_ms is not None else ex.plan.speed_ms) or tracking.DEFAULT_SPEED_MS
         p = np.asarray(v.position, dtype=float)
         d = np.array([w.x, w.y, w.z]) - p
         if float(np.linalg.norm(d)) < PASS_TOLERANCE_M:
@@ -473,12 +469,9 @@ class Executor:
                 return k  # converging on a UAV with the right of way (from any side): stop, let it pass
             if float(rel @ way) / dist < math.cos(math.radians(YIELD_CONE_DEG)):
                 continue  # behind or beside
-            peer_v = np.asarray(peer.velocity, dtype=float)
-            towards = float(peer_v @ (-rel / dist))
+            towards = float(np.asarray(peer.velocity, dtype=float) @ (-rel / dist))
             if towards > YIELD_HEAD_ON_MS and self.index < k:
                 continue  # head-on: the higher index stops
-            if float((way * speed - peer_v) @ (rel / dist)) <= YIELD_HEAD_ON_MS:
-                continue  # it moves on ahead as fast as this one means to: a formation member, not in the way
             return k
         return None
 
