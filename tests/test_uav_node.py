@@ -498,6 +498,9 @@ def test_in_flight_a_uav_stops_for_one_ahead_and_head_on_the_higher_index_gives_
     peers[0] = peer(10.0 + YIELD_RADIUS_M + 1, 10.0)  # moved on
     ex.tick()
     assert ex.active.yielding_to is None and vehicle.calls == ["hold", "goto"] and not ex.active.failed
+    # Each stop is logged for the end record: when, where, for whom, on which leg, until when.
+    assert list(ex.yield_log) == [{"t": 1.0, "for": 0, "cycle": 1, "waypoint": 0, "position": [10.0, 10.0, -25.0],
+                                   "resumed_t": 1.0}]
     for p in (peer(7.0, 10.0), peer(11.0, 14.0)):  # behind, beside (76 degrees off the way)
         peers[0] = p
         ex.tick()
@@ -617,6 +620,7 @@ def test_two_expert_nodes_fly_a_short_mission_over_signed_mavlink(tmp_path):
         assert end["type"] == "end" and end["reason"] == "mission ended (landed)" and end["exit_code"] == 0, end
         assert end["beacons"]["accepted"] > 10 and end["beacons"]["bad_signature"] == 0
         assert end["mavlink"]["bad_signature"] == end["mavlink"]["unsigned"] == 0
+        assert len(end["yield_events"]) == end["yields"]  # every stop to give way logged with its time
         decided = [r for r in cycles if "command" in r]
         assert decided and all(r["decision"] in ("approved", "continue") for r in decided), \
             [(r["cycle"], r["decision"], r.get("refusal_reason")) for r in decided if r["decision"] != "approved"]

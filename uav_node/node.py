@@ -76,6 +76,7 @@ YIELD_RADIUS_M = 5.0  # 2.5 x the guard's MIN_SEPARATION_M: from 5 m/s an X2 sto
 YIELD_CONE_DEG = 45.0  # narrower than the 53 degrees at which a path round a UAV (guard.PEER_PLAN_MARGIN_M) sees it
 YIELD_HEAD_ON_MS = 0.3  # slower than this the other is hovering, not coming
 YIELD_TIMEOUT_S = 10.0  # stopped this long for the same UAV: the plan fails and the next cycle judges anew
+YIELD_LOG_MAX = 500  # stops kept for the end record (when, where, for whom, until when): a mission has tens
 
 
 # ------------------------------------------------------------------------------------------------
@@ -301,6 +302,7 @@ class Executor:
         self.client, self.clock, self.snapshot = client, clock, snapshot
         self.peers, self.index = peers, index  # the swarm's beacons (uav_node.swarm_link) and this UAV's index
         self.yields = 0
+        self.yield_log: deque[dict] = deque(maxlen=YIELD_LOG_MAX)  # each stop to give way, for the end record
         self.active: Execution | None = None
         self.speed_cap: float | None = None  # from an approved ReduceSpeed: caps every later leg
         self._lock = threading.RLock()
@@ -483,11 +485,15 @@ class Executor:
                 if ex.yielding_to is None:
                     self.yields += 1
                     self._call(ex, f"yield[{k}]", self.client.hold)
+                    self.yield_log.append({"t": _r(v.t, 2), "for": k, "cycle": ex.cycle, "waypoint": ex.index,
+                                           "position": [_r(q, 2) for q in v.position], "resumed_t": None})
                 ex.yielding_to, ex.yield_since = k, v.t
             elif v.t - ex.yield_since >= YIELD_TIMEOUT_S:
                 ex.failed = f"stopped {YIELD_TIMEOUT_S:g} s for UAV {k} ahead"
             return True
         if ex.yielding_to is not None:
+            if self.yield_log:
+                self.yield_log[-1]["resumed_t"] = _r(v.t, 2)
             ex.yielding_to = ex.yield_since = None
             if ex.track is not None:  # clear: carry on with the leg (a tracked one from its reference)
                 self._track(ex, v, engage=True)
@@ -1064,6 +1070,7 @@ class UavNode:
                         "reason": self.stop_reason, "exit_code": code, "on_shutdown": shutdown_results,
                         "guard": guard, "mission": self.mission.status() if hasattr(self, "mission") else None,
                         "yields": self.executor.yields if self.executor is not None else 0,
+                        "yield_events": list(self.executor.yield_log) if self.executor is not None else [],
                         **stats})
             self._records.close()
         log.info("uav-%d: stopped (%s)", self.uav_id, self.stop_reason)
