@@ -83,12 +83,11 @@ def _fly(tmp_path, formation_body: bool) -> tuple[list[float], list[Executor]]:
             cl.wait_for(lambda t: t.altitude > ALT - 0.3 and t.mode == "AUTO.LOITER", 30, "take-off")
             ex = Executor(cl, lambda: 0.0, lambda: snapshot(cl), index=k)
             executors.append(ex)
-            v = snapshot(cl)
             home0 = np.array(HOMES[0])
             path = rounded_path(home0) + (OFFSET if k == 1 else 0.0)
             start_line.wait(timeout=30)
             ex.execute(_plan(path, formation_body), "reroute", 1, snapshot(cl))
-            assert v is not None and not ex.active.failed, ex.active.results
+            assert not ex.active.failed, ex.active.results
             period = 1.0 / (TICK_HZ[k] * RATE)
             deadline = time.monotonic() + 60.0 / RATE
             while not ex.active.complete and time.monotonic() < deadline and ex.active.failed is None:

@@ -283,7 +283,7 @@ class Execution:
     results: list[str] = field(default_factory=list)
     yielding_to: int | None = None  # stopped on a leg for this UAV (see YIELD_RADIUS_M)
     yield_since: float | None = None
-    track: Any = None  # uav_node.tracking.PathTrack of a formation body's leg, flown in time
+    track: tracking.PathTrack | None = None  # a formation body's leg, flown in time
 
 
 def _dist(a, b) -> float:
