@@ -160,6 +160,13 @@ def test_safe_formation_change_and_move_in_formation():
     np.testing.assert_allclose(plan.points()[-1], slot)
     plan = approve("Move to position (30, 30, -25) at 5 m/s, maintain formation spacing")
     np.testing.assert_allclose(plan.points()[-1], geo.formation_target((30, 30, -25), V5, 3, 1))
+    # Every member flies this leg slot to slot: the node's right of way is told how far apart the slots are.
+    slots = {k: geo.formation_target((30, 30, -25), V5, 3, k) for k in range(3)}
+    assert [k for k, _ in plan.formation_gaps] == [0, 2]
+    for k, gap in plan.formation_gaps:
+        assert gap == pytest.approx(np.linalg.norm(slots[k] - slots[1]), abs=1e-3) and gap >= gd.MIN_SEPARATION_M
+    alone = approve("Move to position (30, 30, -25) at 5 m/s")
+    assert alone.formation_gaps == ()  # not a formation leg: the full right of way
     leader = gd.VehicleState(index=0, position=(10, 15, -25), battery_pct=80)
     plan = approve("Move to position (30, 30, -25) at 5 m/s, maintain formation spacing", vehicle=leader,
                    others={1: VEHICLE.position, 2: OTHERS[2]})
@@ -363,6 +370,8 @@ def test_a_formation_reroutes_as_one_body_round_the_zone():
         plan = gd.evaluate("Reroute around no-fly zone NFZ-1 to (75, 45, -25)",
                            gd.GuardContext.from_scenario(sc, me, others))
         assert plan.approved and plan.formation_body, plan  # the node flies it in time (uav_node.tracking)
+        assert dict(plan.formation_gaps) == pytest.approx(
+            {j: float(np.linalg.norm(start[j] - start[k])) for j in range(4) if j != k}, abs=1e-3)
         paths[k] = np.vstack([start[k], plan.points()])
         np.testing.assert_allclose(paths[k][-1], geo.formation_target((75, 45, -25), layout, 4, k))
         assert _min_dist_to_zone(paths[k], zone) >= gd.NFZ_PLAN_MARGIN_M - 0.05

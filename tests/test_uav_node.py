@@ -529,6 +529,48 @@ def test_in_flight_a_uav_stops_for_one_ahead_and_head_on_the_higher_index_gives_
     assert lower.active.yielding_to is None
 
 
+def test_in_flight_a_formation_member_keeping_its_slot_on_the_same_leg_is_no_reason_to_stop():
+    """A grid at 5 m spacing hovers with its rows 4.6-5.0 m apart, inside YIELD_RADIUS_M: on a leg every member flies
+    slot to slot (guard.Plan.formation_gaps) the member ahead is stopped for only inside FORMATION_YIELD_FRACTION of
+    the slots' distance, or when it closes faster than FORMATION_CLOSING_MS; a UAV outside the formation, as before."""
+    from types import SimpleNamespace
+
+    from uav_node.guard import Action, Plan, Waypoint
+    from uav_node.node import FORMATION_CLOSING_MS, FORMATION_YIELD_FRACTION, YIELD_RADIUS_M, Executor
+
+    gap = 5.0
+    own_velocity = {"v": (0.0, 0.0, 0.0)}
+    peers: dict = {}
+    vehicle = _FakeVehicle((10.0, 10.0, -25.0))
+
+    def snap():
+        return VehicleSnapshot(1.0, (10.0, 10.0, -25.0), own_velocity["v"], 0.0, 90.0, True, False, {})
+
+    def executor(gaps):
+        ex = Executor(vehicle, lambda: 1.0, snap, peers=lambda: dict(peers), index=4)
+        plan = Plan(c.MoveTo(x=40, y=10, z=-25, speed_ms=5, keep_formation=True), Action.GOTO,
+                    (Waypoint(40.0, 10.0, -25.0, 5.0),), speed_ms=5.0, formation_gaps=gaps)
+        ex.execute(plan, "Move to position (40, 10, -25) at 5 m/s, maintain formation spacing", 1, snap())
+        return ex
+
+    def stops_for(ahead_m, gaps, own_vx=0.0):
+        own_velocity["v"] = (own_vx, 0.0, 0.0)
+        peers.clear()
+        peers[1] = SimpleNamespace(position=(10.0 + ahead_m, 10.0, -25.0), velocity=(0.0, 0.0, 0.0))
+        ex = executor(gaps)
+        ex.tick()
+        return ex.active.yielding_to == 1
+
+    inside = FORMATION_YIELD_FRACTION * gap
+    assert inside < 4.6 < YIELD_RADIUS_M
+    assert not stops_for(4.6, ((1, gap),))  # the row ahead, hovering at its slot: fly on together
+    assert stops_for(4.6, ())  # the same UAV, not a formation member on this leg: stop
+    assert stops_for(inside - 0.2, ((1, gap),))  # well inside the slots' distance: stop
+    assert stops_for(4.6, ((1, gap),), own_vx=FORMATION_CLOSING_MS + 0.5)  # closing fast: not keeping its slot
+    assert not stops_for(4.6, ((1, gap),), own_vx=FORMATION_CLOSING_MS - 0.5)
+    assert stops_for(4.6, ((2, gap),))  # the gap given is another member's
+
+
 def test_config_errors_name_the_field(tmp_path):
     def write(data) -> Path:
         p = tmp_path / "node.json"

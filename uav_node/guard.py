@@ -303,6 +303,11 @@ class Plan:
     # Flown by the formation as one body (a reroute in formation: every member the same path plus its slot
     # offset): the node flies it as a trajectory in time (uav_node.tracking), so the members keep their slots.
     formation_body: bool = False
+    # A leg every member of the formation flies the same way (a Move ... maintain formation spacing, a formation
+    # reroute), each from and to its own slot: the planned distance from this member's slot to each other
+    # member's, (uav, metres).  The node's right of way stops for such a member only well inside it
+    # (uav_node.node.FORMATION_YIELD_FRACTION).
+    formation_gaps: tuple[tuple[int, float], ...] = ()
     approved: bool = True
 
     def points(self) -> np.ndarray:
@@ -453,6 +458,13 @@ def _formation_targets(ctx: GuardContext, layout: geo.FormationLayout, reference
     return {k: geo.formation_target(reference, layout, n, k) for k in range(n)}
 
 
+def _slot_gaps(ctx: GuardContext, slots: Mapping[int, np.ndarray]) -> tuple[tuple[int, float], ...]:
+    """(uav, distance from this member's slot to that member's) for every other member (Plan.formation_gaps)."""
+    me = slots[ctx.vehicle.index]
+    return tuple((k, round(float(np.linalg.norm(q - me)), 3)) for k, q in sorted(slots.items())
+                 if k != ctx.vehicle.index)
+
+
 def _move(cmd: c.MoveTo, ctx: GuardContext, pos: np.ndarray) -> Plan:
     point = np.array([cmd.x, cmd.y, cmd.z])
     if not cmd.keep_formation:
@@ -464,7 +476,8 @@ def _move(cmd: c.MoveTo, ctx: GuardContext, pos: np.ndarray) -> Plan:
     target = targets[ctx.vehicle.index]
     path = geo.leg(pos, target)
     _check(ctx, np.vstack([pos, path]), slot_targets=targets)
-    return Plan(cmd, Action.GOTO, _wps(path, cmd.speed_ms), speed_ms=cmd.speed_ms)
+    return Plan(cmd, Action.GOTO, _wps(path, cmd.speed_ms), speed_ms=cmd.speed_ms,
+                formation_gaps=_slot_gaps(ctx, targets))
 
 
 def _formation(cmd: c.SetFormation, ctx: GuardContext, pos: np.ndarray) -> Plan:
@@ -605,7 +618,8 @@ def _reroute(cmd: c.Reroute, ctx: GuardContext, pos: np.ndarray) -> Plan:
     _check(ctx, mine[None, :], separation=False)
     path = _formation_around(ctx, pos, target)
     _check(ctx, np.vstack([pos, path]), slot_targets=slots)
-    return Plan(cmd, Action.GOTO, _wps(path, speed), speed_ms=speed, formation_body=True)
+    return Plan(cmd, Action.GOTO, _wps(path, speed), speed_ms=speed, formation_body=True,
+                formation_gaps=_slot_gaps(ctx, slots))
 
 
 def formation_offsets(layout: geo.FormationLayout, n: int) -> np.ndarray:

@@ -75,6 +75,14 @@ STARTUP_TIMEOUT_S = 30.0
 YIELD_RADIUS_M = 5.0  # 2.5 x the guard's MIN_SEPARATION_M: from 5 m/s an X2 stops in ~2 m, plus a 4 Hz beacon's age
 YIELD_CONE_DEG = 45.0  # narrower than the 53 degrees at which a path round a UAV (guard.PEER_PLAN_MARGIN_M) sees it
 YIELD_HEAD_ON_MS = 0.3  # slower than this the other is hovering, not coming
+# A formation member on the same leg (guard.Plan.formation_gaps: every member flies it the same way, slot to
+# slot) is stopped for only inside FORMATION_YIELD_FRACTION of the two slots' planned distance, unless it closes
+# faster than FORMATION_CLOSING_MS: a grid at 5 m spacing hovers with its rows 4.6-5.0 m apart (a secure urban-8
+# demo), inside YIELD_RADIUS_M, so at each leg's start every rear member stopped for the one ahead and the grid
+# broke by up to 16 m.  From 1 m/s an X2 stops in ~0.2 m, plus a beacon's age at 4 Hz: 3.5 m of a 5 m gap leaves
+# 1 m above the guard's MIN_SEPARATION_M.
+FORMATION_YIELD_FRACTION = 0.7
+FORMATION_CLOSING_MS = 1.0  # closing faster, the member is not keeping its slot (say it started late): full radius
 YIELD_TIMEOUT_S = 10.0  # stopped this long for the same UAV: the plan fails and the next cycle judges anew
 YIELD_LOG_MAX = 500  # stops kept for the end record (when, where, for whom, until when): a mission has tens
 
@@ -461,12 +469,15 @@ class Executor:
         if float(np.linalg.norm(d)) < PASS_TOLERANCE_M:
             return None
         way = d / np.linalg.norm(d)
+        gaps = dict(ex.plan.formation_gaps)
         for k, peer in sorted(self.peers().items()):
             rel = np.asarray(peer.position, dtype=float) - p
             dist = float(np.linalg.norm(rel))
             if k == self.index or dist > YIELD_RADIUS_M or dist < 1e-6:
                 continue
             closing = -float(rel @ (np.asarray(peer.velocity, dtype=float) - np.asarray(v.velocity, dtype=float)))
+            if k in gaps and closing / dist <= FORMATION_CLOSING_MS and dist > FORMATION_YIELD_FRACTION * gaps[k]:
+                continue  # a formation member keeping its slot on the same leg
             if k < self.index and closing / dist > YIELD_HEAD_ON_MS:
                 return k  # converging on a UAV with the right of way (from any side): stop, let it pass
             if float(rel @ way) / dist < math.cos(math.radians(YIELD_CONE_DEG)):
