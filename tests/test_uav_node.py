@@ -621,6 +621,42 @@ def test_a_formation_leg_starts_once_no_member_of_it_is_still_forming_up():
     assert vehicle.calls == ["goto"]  # waited long enough: the leg starts anyway
 
 
+def test_near_its_waypoint_a_uav_stops_only_for_one_on_the_waypoint_itself():
+    """Inside PASS_TOLERANCE_M of the waypoint the right of way's cone is no reason to stop (the next slot's member
+    is near), but another UAV on the waypoint is: nearer to it than MIN_SEPARATION_M and than this UAV.  In an
+    urban-8 run a member flew on into a slot 1.1 m from a neighbour still hovering over its pad."""
+    from types import SimpleNamespace
+
+    from uav_node.guard import MIN_SEPARATION_M, Action, Plan, Waypoint
+    from uav_node.node import PASS_TOLERANCE_M, Executor
+
+    here = {"pos": (10.0, 10.0, -25.0)}
+    peers: dict = {}
+    vehicle = _FakeVehicle((10.0, 10.0, -25.0))
+    slot = (11.2, 10.0, -25.0)  # 1.2 m ahead: inside the tolerance
+
+    def snap():
+        return VehicleSnapshot(1.0, here["pos"], (0.0, 0.0, 0.0), 0.0, 90.0, True, False, {})
+
+    ex = Executor(vehicle, lambda: 1.0, snap, peers=lambda: dict(peers), index=3)
+    ex.execute(Plan(c.SetFormation(shape="grid", spacing_m=5, heading_deg=0), Action.GOTO, (Waypoint(*slot, 5.0),)),
+               "Form a grid formation with 5 m spacing, heading 0 degrees", 1, snap())
+    assert 1.2 < PASS_TOLERANCE_M
+    peers[6] = SimpleNamespace(position=(12.2, 10.0, -25.0), velocity=(0.0, 0.0, 0.0))  # 1.0 m past the slot
+    ex.tick()
+    assert ex.active.yielding_to == 6
+    here["pos"] = (10.6, 10.0, -25.0)  # drifted while stopped: now nearer to the slot than the other
+    ex.tick()
+    assert ex.active.yielding_to == 6  # still stopped for it
+    peers[6] = SimpleNamespace(position=(11.2 + MIN_SEPARATION_M + 0.5, 10.0, -25.0), velocity=(0.0, 0.0, 0.0))
+    ex.tick()
+    assert ex.active.yielding_to is None  # it has left the slot: carry on
+    here["pos"] = (11.0, 10.0, -25.0)
+    peers[6] = SimpleNamespace(position=(12.4, 10.0, -25.0), velocity=(0.0, 0.0, 0.0))  # the next slot's member
+    ex.tick()
+    assert ex.active.yielding_to is None  # 1.2 m from the slot, but this UAV is nearer: no stop
+
+
 def test_config_errors_name_the_field(tmp_path):
     def write(data) -> Path:
         p = tmp_path / "node.json"

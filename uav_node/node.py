@@ -58,6 +58,7 @@ from command_model import DEFAULT_MODEL_DIR
 from scenarios.mission_state import Phase
 from uav_node import geometry as geo
 from uav_node import tracking
+from uav_node.guard import MIN_SEPARATION_M
 
 log = logging.getLogger("privswarm.uav")
 
@@ -93,6 +94,10 @@ FORMATION_CLOSING_MS = 1.0  # closing faster, the member is not keeping its slot
 FORMING_PHASE = Phase.FORMATION_CHANGE.value
 MOVING_PHASE = Phase.TRANSIT.value  # only a member already in transit waits: one rejoining must fly to its slot
 FORMATION_START_WAIT_S = 120.0  # then the leg starts anyway: two decision cycles of an 8-UAV swarm here
+# Within PASS_TOLERANCE_M of its waypoint a UAV stops only for another on the waypoint itself (nearer to it than
+# MIN_SEPARATION_M, and than this UAV): in a secure urban-8 demo a member's grid slot was 1.1 m from where a
+# neighbour hovered after its take-off, waiting for its own formation command; the member stopped for it, then,
+# inside the tolerance, flew on to the slot and hovered 0.9-1.3 m from it for 60 s.
 YIELD_TIMEOUT_S = 10.0  # stopped this long for the same UAV: the plan fails and the next cycle judges anew
 YIELD_LOG_MAX = 500  # stops kept for the end record (when, where, for whom, until when): a mission has tens
 
@@ -494,9 +499,10 @@ class Executor:
             return None
         w = ex.plan.waypoints[ex.index]
         p = np.asarray(v.position, dtype=float)
-        d = np.array([w.x, w.y, w.z]) - p
+        target = np.array([w.x, w.y, w.z])
+        d = target - p
         if float(np.linalg.norm(d)) < PASS_TOLERANCE_M:
-            return None
+            return self._occupant(target, float(np.linalg.norm(d)), ex.yielding_to)
         way = d / np.linalg.norm(d)
         gaps = dict(ex.plan.formation_gaps)
         for k, peer in sorted(self.peers().items()):
@@ -515,6 +521,15 @@ class Executor:
             if towards > YIELD_HEAD_ON_MS and self.index < k:
                 continue  # head-on: the higher index stops
             return k
+        return None
+
+    def _occupant(self, target: np.ndarray, own_distance: float, stopped_for: int | None) -> int | None:
+        """Another UAV on the waypoint: nearer to it than MIN_SEPARATION_M and than this UAV is (the one already
+        stopped for: while it is nearer than MIN_SEPARATION_M, so that drifting while stopped does not resume)."""
+        for k, peer in sorted(self.peers().items()):
+            gap = float(np.linalg.norm(np.asarray(peer.position, dtype=float) - target))
+            if k != self.index and gap < MIN_SEPARATION_M and (gap < own_distance or k == stopped_for):
+                return k
         return None
 
     def _give_way(self, ex: Execution, v) -> bool:
