@@ -343,6 +343,8 @@ class _FakeVehicle:
 
         if name in ("arm", "takeoff", "goto", "hold", "rtl", "land", "orbit"):
             return lambda *a, **k: (self.calls.append(name), MavResult.ACCEPTED)[1]
+        if name == "move_setpoint":  # the streamed setpoint moved (no acknowledgement in MAVLink)
+            return lambda *a, **k: (self.calls.append(name), True)[1]
         raise AttributeError(name)
 
 
@@ -602,6 +604,10 @@ def test_a_formation_leg_starts_once_no_member_of_it_is_still_forming_up():
     peers[0] = SimpleNamespace(position=far, velocity=(0.0, 0.0, 0.0), phase=FORMING_PHASE)
     ex = start(((0, 5.0),))
     assert vehicle.calls == [] and ex.active.waiting_since == 10.0
+    waiting = ex.active
+    ex.execute(Plan(c.ReduceSpeed(speed_ms=2), Action.SET_SPEED, (), speed_ms=2.0),
+               "Reduce speed to 2 m/s due to low visibility", 4, snap())
+    assert vehicle.calls == [] and ex.active is waiting  # the cap waits for the leg too
     clock["t"] = 20.0
     ex.tick()
     assert vehicle.calls == []  # the leader still forming: hover
@@ -655,6 +661,33 @@ def test_near_its_waypoint_a_uav_stops_only_for_one_on_the_waypoint_itself():
     peers[6] = SimpleNamespace(position=(12.4, 10.0, -25.0), velocity=(0.0, 0.0, 0.0))  # the next slot's member
     ex.tick()
     assert ex.active.yielding_to is None  # 1.2 m from the slot, but this UAV is nearer: no stop
+
+
+def test_a_speed_cap_during_a_tracked_formation_leg_leaves_the_leg_flying():
+    """Reduce speed approved while a formation reroute is flown in time (uav_node.tracking): the leg stays the active
+    execution and streams its setpoints at the capped speed; replaced by the cap, it was no longer ticked and the
+    UAV stopped at its last setpoint."""
+    from uav_node.guard import Action, Plan, Waypoint
+    from uav_node.node import Executor
+
+    clock = {"t": 10.0}
+    vehicle = _FakeVehicle((10.0, 10.0, -25.0))
+
+    def snap():
+        return VehicleSnapshot(clock["t"], (10.0, 10.0, -25.0), (0.0, 0.0, 0.0), 0.0, 90.0, True, False, {})
+
+    ex = Executor(vehicle, lambda: clock["t"], snap)
+    path = (Waypoint(20.0, 10.0, -25.0, 5.0), Waypoint(25.0, 15.0, -25.0, 5.0), Waypoint(25.0, 30.0, -25.0, 5.0))
+    ex.execute(Plan(c.Reroute(zone="NFZ-1", x=25, y=30, z=-25), Action.GOTO, path, speed_ms=5.0,
+                    formation_body=True), "Reroute around no-fly zone NFZ-1 to (25, 30, -25)", 1, snap())
+    leg = ex.active
+    assert leg.track is not None and vehicle.calls == ["goto"]
+    cap = ex.execute(Plan(c.ReduceSpeed(speed_ms=2), Action.SET_SPEED, (), speed_ms=2.0),
+                     "Reduce speed to 2 m/s due to low visibility", 2, snap())
+    assert cap.complete and ex.active is leg and ex.speed_cap == 2.0
+    clock["t"] = 11.0
+    ex.tick()
+    assert vehicle.calls == ["goto", "move_setpoint"] and leg.track.v_ref <= 2.0
 
 
 def test_config_errors_name_the_field(tmp_path):

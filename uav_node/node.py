@@ -411,10 +411,12 @@ class Executor:
                 ex.stage, ex.complete, ex.completed_at = "done", True, now
                 cur = self.active
                 if (cur is not None and cur.plan is not None and cur.stage == "legs" and not cur.complete
-                        and cur.failed is None and cur.track is None):  # a tracked leg takes the cap next tick
-                    w = cur.plan.waypoints[cur.index]  # re-send the leg being flown, at the capped speed
-                    self._call(ex, f"goto[{cur.index}]",
-                               lambda: self.client.goto(w.x, w.y, w.z, speed=self._speed(w.speed_ms)))
+                        and cur.failed is None):
+                    # A tracked leg takes the cap at its next tick, one not started yet when it starts.
+                    if cur.track is None and cur.waiting_since is None:
+                        w = cur.plan.waypoints[cur.index]  # re-send the leg being flown, at the capped speed
+                        self._call(ex, f"goto[{cur.index}]",
+                                   lambda: self.client.goto(w.x, w.y, w.z, speed=self._speed(w.speed_ms)))
                     ex.reported = True  # the leg carries on as the active execution
                     return ex
                 self._replace(ex)
