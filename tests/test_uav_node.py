@@ -573,60 +573,6 @@ def test_in_flight_a_formation_member_keeping_its_slot_on_the_same_leg_is_no_rea
     assert stops_for(4.6, ((2, gap),))  # the gap given is another member's
 
 
-def test_a_formation_leg_starts_once_no_member_of_it_is_still_forming_up():
-    """Each member moves on to transit when it sees the swarm formed, so one may get its move in formation a cycle
-    before the others: in transit, it hovers at its slot until no member of the leg reports formation_change (or
-    FORMATION_START_WAIT_S has passed), instead of setting off alone; a leg outside a formation, or a member itself
-    still forming up (rejoining), starts at once."""
-    from types import SimpleNamespace
-
-    from uav_node.guard import Action, Plan, Waypoint
-    from uav_node.node import FORMATION_START_WAIT_S, FORMING_PHASE, Executor
-
-    clock = {"t": 10.0}
-    own = {"phase": "transit"}
-    peers: dict = {}
-    vehicle = _FakeVehicle((10.0, 10.0, -25.0))
-
-    def snap():
-        return VehicleSnapshot(clock["t"], (10.0, 10.0, -25.0), (0.0, 0.0, 0.0), 0.0, 90.0, True, False, {})
-
-    def start(gaps):
-        ex = Executor(vehicle, lambda: clock["t"], snap, peers=lambda: dict(peers), index=1,
-                      phase=lambda: own["phase"])
-        plan = Plan(c.MoveTo(x=40, y=10, z=-25, speed_ms=5, keep_formation=True), Action.GOTO,
-                    (Waypoint(40.0, 10.0, -25.0, 5.0),), speed_ms=5.0, formation_gaps=gaps)
-        vehicle.calls.clear()
-        ex.execute(plan, "Move to position (40, 10, -25) at 5 m/s, maintain formation spacing", 3, snap())
-        return ex
-
-    far = (-30.0, 10.0, -25.0)  # out of the right of way's reach
-    peers[0] = SimpleNamespace(position=far, velocity=(0.0, 0.0, 0.0), phase=FORMING_PHASE)
-    ex = start(((0, 5.0),))
-    assert vehicle.calls == [] and ex.active.waiting_since == 10.0
-    waiting = ex.active
-    ex.execute(Plan(c.ReduceSpeed(speed_ms=2), Action.SET_SPEED, (), speed_ms=2.0),
-               "Reduce speed to 2 m/s due to low visibility", 4, snap())
-    assert vehicle.calls == [] and ex.active is waiting  # the cap waits for the leg too
-    clock["t"] = 20.0
-    ex.tick()
-    assert vehicle.calls == []  # the leader still forming: hover
-    peers[0] = SimpleNamespace(position=far, velocity=(0.0, 0.0, 0.0), phase="transit")
-    ex.tick()
-    assert vehicle.calls == ["goto"] and ex.active.waiting_since is None
-    assert list(ex.formation_waits) == [{"t": 10.0, "cycle": 3, "started_t": 20.0}]
-    peers[0] = SimpleNamespace(position=far, velocity=(0.0, 0.0, 0.0), phase=FORMING_PHASE)
-    assert start(()).active.waiting_since is None and vehicle.calls == ["goto"]  # not a formation leg
-    assert start(((2, 5.0),)).active.waiting_since is None  # the member forming up is not on this leg
-    own["phase"] = FORMING_PHASE  # this member rejoining (back from a task) while the others form up round it
-    assert start(((0, 5.0),)).active.waiting_since is None and vehicle.calls == ["goto"]
-    own["phase"] = "transit"
-    ex = start(((0, 5.0),))
-    clock["t"] += FORMATION_START_WAIT_S
-    ex.tick()
-    assert vehicle.calls == ["goto"]  # waited long enough: the leg starts anyway
-
-
 def test_near_its_waypoint_a_uav_stops_only_for_one_on_the_waypoint_itself():
     """Inside PASS_TOLERANCE_M of the waypoint the right of way's cone is no reason to stop (the next slot's member
     is near), but another UAV on the waypoint is: nearer to it than MIN_SEPARATION_M and than this UAV.  In an

@@ -55,7 +55,6 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from command_model import DEFAULT_MODEL_DIR
-from scenarios.mission_state import Phase
 from uav_node import geometry as geo
 from uav_node import tracking
 from uav_node.guard import MIN_SEPARATION_M
@@ -85,15 +84,6 @@ YIELD_HEAD_ON_MS = 0.3  # slower than this the other is hovering, not coming
 # 1 m above the guard's MIN_SEPARATION_M.
 FORMATION_YIELD_FRACTION = 0.7
 FORMATION_CLOSING_MS = 1.0  # closing faster, the member is not keeping its slot (say it started late): full radius
-# A leg the whole formation flies starts once no member of it is still forming up (its beacon's phase
-# formation_change): each member moves on to transit when it sees the swarm formed, so one may get its move a
-# cycle before the others get theirs.  In a secure urban-8 demo UAV 7 set off alone, stopped for the member
-# ahead (the right of way) and hovered 1.3-1.8 m off its slot for the 60 s until the others' moves came.  Only a
-# member in transit waits: in urban-4 a member back from a task was given a formation reroute to its slot while
-# the others, forming up, waited for it; had it waited for them, both would have (120 s lost in one run).
-FORMING_PHASE = Phase.FORMATION_CHANGE.value
-MOVING_PHASE = Phase.TRANSIT.value  # only a member already in transit waits: one rejoining must fly to its slot
-FORMATION_START_WAIT_S = 120.0  # then the leg starts anyway: two decision cycles of an 8-UAV swarm here
 # Within PASS_TOLERANCE_M of its waypoint a UAV stops only for another on the waypoint itself (nearer to it than
 # MIN_SEPARATION_M, and than this UAV): in a secure urban-8 demo a member's grid slot was 1.1 m from where a
 # neighbour hovered after its take-off, waiting for its own formation command; the member stopped for it, then,
@@ -307,7 +297,6 @@ class Execution:
     yielding_to: int | None = None  # stopped on a leg for this UAV (see YIELD_RADIUS_M)
     yield_since: float | None = None
     track: tracking.PathTrack | None = None  # a formation body's leg, flown in time
-    waiting_since: float | None = None  # a formation leg not started: a member of it is still forming up
 
 
 def _dist(a, b) -> float:
@@ -322,14 +311,11 @@ class Executor:
     """Flies approved plans over MAVLink; a thread sequences the waypoints and notices completion."""
 
     def __init__(self, client, clock: Callable[[], float], snapshot: Callable[[], Any],
-                 peers: Callable[[], dict] | None = None, index: int = 0,
-                 phase: Callable[[], str] | None = None) -> None:
+                 peers: Callable[[], dict] | None = None, index: int = 0) -> None:
         self.client, self.clock, self.snapshot = client, clock, snapshot
         self.peers, self.index = peers, index  # the swarm's beacons (uav_node.swarm_link) and this UAV's index
-        self.phase = phase  # this UAV's mission phase (uav_node.mission), as its beacon carries it
         self.yields = 0
         self.yield_log: deque[dict] = deque(maxlen=YIELD_LOG_MAX)  # each stop to give way, for the end record
-        self.formation_waits: deque[dict] = deque(maxlen=YIELD_LOG_MAX)  # each formation leg held for a member
         self.active: Execution | None = None
         self.speed_cap: float | None = None  # from an approved ReduceSpeed: caps every later leg
         self._lock = threading.RLock()
@@ -412,8 +398,7 @@ class Executor:
                 cur = self.active
                 if (cur is not None and cur.plan is not None and cur.stage == "legs" and not cur.complete
                         and cur.failed is None):
-                    # A tracked leg takes the cap at its next tick, one not started yet when it starts.
-                    if cur.track is None and cur.waiting_since is None:
+                    if cur.track is None:  # a tracked leg takes the cap at its next tick
                         w = cur.plan.waypoints[cur.index]  # re-send the leg being flown, at the capped speed
                         self._call(ex, f"goto[{cur.index}]",
                                    lambda: self.client.goto(w.x, w.y, w.z, speed=self._speed(w.speed_ms)))
@@ -429,11 +414,12 @@ class Executor:
                 ex.stage = "takeoff"
             elif a is Action.GOTO:
                 ex.stage, ex.last_leg = "legs", len(wps) - 1
-                if self._formation_forming(plan):
-                    ex.waiting_since = v.t  # hover at the slot; tick() starts the leg with the others
-                    self.formation_waits.append({"t": _r(v.t, 2), "cycle": cycle, "started_t": None})
+                points = [(w.x, w.y, w.z) for w in wps]
+                if plan.formation_body and tracking.trackable(v.position, points):
+                    ex.track = tracking.PathTrack.start(v.position, points, v.t)
+                    self._track(ex, v, engage=True)
                 else:
-                    self._start_legs(ex, v)
+                    self._goto(ex, 0)
             elif a is Action.ORBIT:
                 o = plan.orbit
                 entry = next((k for k, w in enumerate(wps) if abs(math.hypot(w.x - o.x, w.y - o.y) - o.radius_m) < 0.05
@@ -460,22 +446,6 @@ class Executor:
             else:
                 ex.failed = f"unknown action {a}"
             return ex
-
-    def _start_legs(self, ex: Execution, v) -> None:
-        points = [(w.x, w.y, w.z) for w in ex.plan.waypoints]
-        if ex.plan.formation_body and tracking.trackable(v.position, points):
-            ex.track = tracking.PathTrack.start(v.position, points, v.t)
-            self._track(ex, v, engage=True)
-        else:
-            self._goto(ex, 0)
-
-    def _formation_forming(self, plan) -> bool:
-        """True while this UAV is in transit and a member of this formation leg (guard.Plan.formation_gaps) reports
-        it is still forming up (a member rejoining, forming up itself, waits for nobody)."""
-        if not plan.formation_gaps or self.peers is None or self.phase is None or self.phase() != MOVING_PHASE:
-            return False
-        peers = self.peers()
-        return any(getattr(peers.get(k), "phase", None) == FORMING_PHASE for k, _ in plan.formation_gaps)
 
     def _replace(self, ex: Execution | None) -> None:
         cur = self.active
@@ -595,14 +565,6 @@ class Executor:
                 if not v.landed and abs(v.altitude_m + wps[0].z) <= TAKEOFF_DONE_M:
                     done()
             elif ex.stage == "legs":
-                if ex.waiting_since is not None:
-                    if self._formation_forming(ex.plan) and now - ex.waiting_since < FORMATION_START_WAIT_S:
-                        return
-                    ex.waiting_since = None
-                    if self.formation_waits:
-                        self.formation_waits[-1]["started_t"] = _r(now, 2)
-                    self._start_legs(ex, v)
-                    return
                 if self._give_way(ex, v):
                     return
                 if ex.track is not None:
@@ -804,8 +766,7 @@ class UavNode:
             self.camera = CameraFeed(cfg.camera_address, self.uav_id)
         self.source = self._build_source()
         peers = (lambda: self.swarm.peer_states()) if self.swarm is not None else None
-        self.executor = Executor(self.client, self.clock, self.snapshot, peers=peers, index=self.uav_id,
-                                 phase=lambda: self.mission.phase.value)
+        self.executor = Executor(self.client, self.clock, self.snapshot, peers=peers, index=self.uav_id)
         self.executor.start_thread()
 
     # -- one cycle
@@ -1137,7 +1098,6 @@ class UavNode:
                         "guard": guard, "mission": self.mission.status() if hasattr(self, "mission") else None,
                         "yields": self.executor.yields if self.executor is not None else 0,
                         "yield_events": list(self.executor.yield_log) if self.executor is not None else [],
-                        "formation_waits": list(self.executor.formation_waits) if self.executor is not None else [],
                         **stats})
             self._records.close()
         log.info("uav-%d: stopped (%s)", self.uav_id, self.stop_reason)
