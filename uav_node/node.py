@@ -84,10 +84,6 @@ YIELD_HEAD_ON_MS = 0.3  # slower than this the other is hovering, not coming
 # 1 m above the guard's MIN_SEPARATION_M.
 FORMATION_YIELD_FRACTION = 0.7
 FORMATION_CLOSING_MS = 1.0  # closing faster, the member is not keeping its slot (say it started late): full radius
-# Within PASS_TOLERANCE_M of its waypoint a UAV stops only for another on the waypoint itself (nearer to it than
-# MIN_SEPARATION_M, and than this UAV): in a secure urban-8 demo a member's grid slot was 1.1 m from where a
-# neighbour hovered after its take-off, waiting for its own formation command; the member stopped for it, then,
-# inside the tolerance, flew on to the slot and hovered 0.9-1.3 m from it for 60 s.
 YIELD_TIMEOUT_S = 10.0  # stopped this long for the same UAV: the plan fails and the next cycle judges anew
 YIELD_LOG_MAX = 500  # stops kept for the end record (when, where, for whom, until when): a mission has tens
 
@@ -473,9 +469,10 @@ class Executor:
         p = np.asarray(v.position, dtype=float)
         target = np.array([w.x, w.y, w.z])
         d = target - p
-        if float(np.linalg.norm(d)) < PASS_TOLERANCE_M:
-            return self._occupant(target, float(np.linalg.norm(d)), ex.yielding_to)
-        way = d / np.linalg.norm(d)
+        to_go = float(np.linalg.norm(d))
+        if to_go < PASS_TOLERANCE_M:
+            return self._occupant(target, to_go, ex.yielding_to)
+        way = d / to_go
         gaps = dict(ex.plan.formation_gaps)
         for k, peer in sorted(self.peers().items()):
             rel = np.asarray(peer.position, dtype=float) - p
@@ -496,8 +493,11 @@ class Executor:
         return None
 
     def _occupant(self, target: np.ndarray, own_distance: float, stopped_for: int | None) -> int | None:
-        """Another UAV on the waypoint: nearer to it than MIN_SEPARATION_M and than this UAV is (the one already
-        stopped for: while it is nearer than MIN_SEPARATION_M, so that drifting while stopped does not resume)."""
+        """Within PASS_TOLERANCE_M of its waypoint, the one UAV to stop for: another on the waypoint itself, nearer
+        to it than MIN_SEPARATION_M and than this UAV is (the one already stopped for, while it is nearer than
+        MIN_SEPARATION_M, so that drifting while stopped does not resume).  In a secure urban-8 demo a member's grid
+        slot was 1.1 m from where a neighbour hovered after its take-off; inside the tolerance the member flew on
+        into the slot and hovered 0.9-1.3 m from it for 60 s."""
         for k, peer in sorted(self.peers().items()):
             gap = float(np.linalg.norm(np.asarray(peer.position, dtype=float) - target))
             if k != self.index and gap < MIN_SEPARATION_M and (gap < own_distance or k == stopped_for):
