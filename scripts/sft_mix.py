@@ -43,6 +43,13 @@ writes them, so a stage can be rerun from the same generator output:
   twins3    expert rule with a copy whose one thresholded reading moved across its threshold, relabelled and
   twins4    captioned afresh, plus a share of unpaired rows; TWINS .. TWINS5 below say which rows and why
   twins5
+  hard      hard-example mining: rows of seed 9 (`--seed 9 --n 120000 --heldout 0`; for hard10 seed 10, `--seed 10
+  hard10    --n 60000 --heldout 0`; any split, no earlier stage trained on it), scored by the previous model with
+            scripts/score_rows.py (`--scores`, one or more files; only the rows scored are drawn from), without
+            seed 0's
+            val/test/heldout captions: every row the model gets wrong (HARD_WRONG_COPIES times), every other row
+            whose least right-token probability is below HARD_MIN_P, and each remaining row with probability
+            HARD_OTHER_KEEP; shuffled with random.Random("privswarm-sft19")
 
 Each mix is written as DIR/train.jsonl plus seed 0's val.jsonl (early stopping on the same rows every stage).
 
@@ -140,6 +147,13 @@ _TASK_RULES = ("inspect", "orbit", "hold", "formation")
 TWINS5 = TwinMix(keep={**TWINS4.keep, **{rule: 0.12 for rule in _TASK_RULES}}, default_keep=0.0, other_keep=0.15,
                  rng="privswarm-sft17", only_first=TWINS4.only_first | frozenset(_TASK_RULES), flips=TWINS4.flips,
                  first={**TWINS4.first, **{rule: ("link",) for rule in _TASK_RULES}})
+# Stage 19 (from stage 16, 93.97 %), hard-example mining. Scored on seed 0's test split, every one of stage 16's
+# 181 errors has a least right-token probability below 0.7, and 669 rows (22 %) are below 0.9: the rows near a
+# wrong answer, whichever rule decides them. Per-rule weighting (rules, twins) kept whole rules; this keeps the
+# rows themselves.
+HARD_MIN_P = 0.9
+HARD_WRONG_COPIES = 2  # the rows it gets wrong, seen twice in the epoch
+HARD_OTHER_KEEP = 0.25  # rows it is sure of, so what it gets right is not forgotten
 TWIN_MIXES = {"twins": TWINS, "twins2": TWINS2, "twins3": TWINS3, "twins4": TWINS4, "twins5": TWINS5}
 
 
@@ -311,6 +325,23 @@ def twins(seed0: Path, sources: list[Path], mix: TwinMix = TWINS) -> list[dict]:
     return keep
 
 
+def hard(seed0: Path, source: Path, score_files: list[Path]) -> list[dict]:
+    scores = {s["id"]: s for p in score_files for s in _rows(p)}
+    held = _held_out(seed0)
+    rng = random.Random("privswarm-sft19")
+    keep = []
+    for r in [row for split in ("train", "val", "test") for row in _rows(source / f"{split}.jsonl")]:
+        s = scores.get(r["id"])
+        if s is None or r["caption"] in held:
+            continue
+        if not s["exact"]:
+            keep.extend([r] * HARD_WRONG_COPIES)
+        elif s["min_p"] < HARD_MIN_P or rng.random() < HARD_OTHER_KEEP:
+            keep.append(r)
+    rng.shuffle(keep)
+    return keep
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seed0", type=Path, required=True, help="privswarm dataset generate --seed 0 output")
@@ -322,19 +353,27 @@ def main() -> None:
     ap.add_argument("--seed6", type=Path, help="privswarm dataset generate --seed 6 --n 120000 --heldout 0 output")
     ap.add_argument("--seed7", type=Path, help="privswarm dataset generate --seed 7 --n 120000 --heldout 0 output")
     ap.add_argument("--seed8", type=Path, help="privswarm dataset generate --seed 8 --n 120000 --heldout 0 output")
+    ap.add_argument("--seed9", type=Path, help="privswarm dataset generate --seed 9 --n 120000 --heldout 0 output")
+    ap.add_argument("--seed10", type=Path, help="privswarm dataset generate --seed 10 --n 60000 --heldout 0 output")
+    ap.add_argument("--scores", type=Path, nargs="+", help="scripts/score_rows.py output on --seed9 train rows")
     ap.add_argument("--eval", type=Path, help="the previous default's eval-mpc.json (weighted, fresh, seed2)")
     ap.add_argument("--mix", choices=("weighted", "fresh", "seed2", "seed3", "lowvis", "rules", "speedband",
-                                      *TWIN_MIXES), required=True)
+                                      "hard", "hard10", *TWIN_MIXES), required=True)
     ap.add_argument("--out", type=Path, required=True)
     a = ap.parse_args()
     sources = {"seed2": "seed2", "seed3": "seed3", "lowvis": "seed4", "rules": "seed5", "speedband": "seed6",
-               "twins": "seed6", "twins2": "seed6", "twins3": "seed6", "twins4": "seed7", "twins5": "seed8"}
+               "twins": "seed6", "twins2": "seed6", "twins3": "seed6", "twins4": "seed7", "twins5": "seed8",
+               "hard": "seed9", "hard10": "seed10"}
     source = sources.get(a.mix, "seed1")
     if getattr(a, source) is None:
         ap.error(f"--mix {a.mix} needs --{source}")
-    if a.eval is None and a.mix not in ("seed3", "lowvis", "rules", "speedband", *TWIN_MIXES):
+    if a.eval is None and a.mix not in ("seed3", "lowvis", "rules", "speedband", "hard", "hard10", *TWIN_MIXES):
         ap.error(f"--mix {a.mix} needs --eval")
-    if a.mix == "seed3":
+    if a.mix in ("hard", "hard10") and not a.scores:
+        ap.error(f"--mix {a.mix} needs --scores")
+    if a.mix in ("hard", "hard10"):
+        rows = hard(a.seed0, getattr(a, source), a.scores)
+    elif a.mix == "seed3":
         rows = seed3_natural(a.seed0, a.seed3)
     elif a.mix == "lowvis":
         rows = seed4_low_visibility(a.seed0, a.seed4)

@@ -1,0 +1,65 @@
+"""scripts/score_rows.py and the hard mix it feeds: teacher-forced scoring counts what greedy generation writes."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from command_model import DEFAULT_MODEL_DIR
+from command_model.generate import generate_commands, load_model
+from scenarios.dataset import generate, write_dataset
+from tests.scripts import load_script
+from uav_node import commands as cl
+
+SCORED_ROWS = 40  # fresh captions; the shipped model gets most right, so wrong labels make the wrong ones
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    return load_model(DEFAULT_MODEL_DIR, "mpc")
+
+
+def test_teacher_forced_exactness_is_greedy_exact_match(shipped):
+    model, tok = shipped
+    rows = generate(n=SCORED_ROWS, seed=4242)
+    # Half the rows get another valid command as their label, so both outcomes are scored.
+    wrong = [{**r, "command": cl.render(cl.Land() if not r["command"].startswith("Land") else cl.ReturnToHome())}
+             for r in rows[: SCORED_ROWS // 2]]
+    rows = wrong + rows[SCORED_ROWS // 2:]
+    scored = load_script("score_rows").score(model, tok, rows)
+    preds = generate_commands(model, tok, [r["caption"] for r in rows])
+    assert [s["exact"] for s in scored] == [p == r["command"] for p, r in zip(preds, rows, strict=True)]
+    assert any(s["exact"] for s in scored) and not all(s["exact"] for s in scored)
+    for s, r in zip(scored, rows, strict=True):
+        assert s["id"] == r["id"] and 0.0 <= s["min_p"] <= 1.0 and s["nll"] >= 0.0
+        if not s["exact"]:
+            assert s["min_p"] < 0.5 + 1e-6  # a token that is not the first choice has at most half the mass
+
+
+def test_the_hard_mix_keeps_wrong_rows_twice_near_misses_once_and_leaves_out_held_out_captions(tmp_path):
+    write_dataset(tmp_path / "seed0", n=200, seed=0, heldout=20)
+    write_dataset(tmp_path / "seed9", n=400, seed=9, heldout=0)
+    train = [json.loads(line) for line in (tmp_path / "seed9" / "train.jsonl").read_text().splitlines()]
+    held = {json.loads(line)["caption"] for s in ("val", "test", "heldout")
+            for line in (tmp_path / "seed0" / f"{s}.jsonl").read_text().splitlines()}
+    sft_mix = load_script("sft_mix")
+    scores = [{"id": r["id"], "exact": i % 10 != 0, "min_p": 0.3 if i % 10 in (0, 1) else 0.999, "nll": 0.0}
+              for i, r in enumerate(train[:300])]  # rows after the first 300 were not scored
+    (tmp_path / "s.jsonl").write_text("".join(json.dumps(s) + "\n" for s in scores))
+    rows = sft_mix.hard(tmp_path / "seed0", tmp_path / "seed9", [tmp_path / "s.jsonl"])
+    count = {}
+    for r in rows:
+        count[r["id"]] = count.get(r["id"], 0) + 1
+    for i, r in enumerate(train):
+        if i >= 300 or r["caption"] in held:
+            assert r["id"] not in count
+        elif i % 10 == 0:
+            assert count[r["id"]] == sft_mix.HARD_WRONG_COPIES
+        elif i % 10 == 1:
+            assert count[r["id"]] == 1
+        else:
+            assert count.get(r["id"], 0) <= 1
+    sure = [r for i, r in enumerate(train[:300]) if i % 10 > 1 and r["caption"] not in held]
+    kept = sum(r["id"] in count for r in sure) / len(sure)
+    assert 0.1 < kept < 0.45  # about HARD_OTHER_KEEP of the rows the model is sure of
