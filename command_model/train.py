@@ -34,6 +34,9 @@ from command_model.tokenizer import (
 
 # Default shape: the issue's (and bench gpt2's `small`): 4 layers, 256 wide, 4 heads, 128 positions.
 N_LAYER, N_EMBD, N_HEAD, N_POSITIONS = 4, 256, 4, 128
+# The gain over the best validation loss that counts as progress for early stopping: about 1 % of the
+# shipped model's loss (0.011-0.013 on seed 0's val split), the size of the wobble between passes.
+MIN_VAL_IMPROVEMENT = 1e-4
 
 
 @dataclass
@@ -83,6 +86,21 @@ def _lr_lambda(total: int, warmup: int, min_ratio: float):
         frac = min((step - warmup) / max(total - warmup, 1), 1.0)
         return max(1.0 - frac, min_ratio)
     return f
+
+
+def record_validation(state: dict, val: float) -> bool:
+    """Update the best loss and the patience count for a validation pass; True when it is the best so far.
+
+    The lowest loss is always the model kept. Only a gain of MIN_VAL_IMPROVEMENT resets the patience count,
+    so a run creeping down by noise-sized steps still stops. (Before stage 19 a smaller gain kept the older
+    weights: stage 15 kept step 500's although steps 1000 and 1144 were lower.)
+    """
+    if val >= state["best_val"]:
+        state["bad_evals"] += 1
+        return False
+    state["bad_evals"] = 0 if val < state["best_val"] - MIN_VAL_IMPROVEMENT else state["bad_evals"] + 1
+    state["best_val"] = val
+    return True
 
 
 @torch.no_grad()
@@ -211,11 +229,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> dict:
                 state["elapsed_s"] = time.monotonic() - started
                 state["history"].append({"step": state["step"], "train_loss": loss, "val_loss": val,
                                          "elapsed_s": round(state["elapsed_s"], 1)})
-                if val < state["best_val"] - 1e-4:
-                    state["best_val"], state["bad_evals"] = val, 0
+                if record_validation(state, val):
                     save_best()
-                else:
-                    state["bad_evals"] += 1
                 save_checkpoint(epoch_gen_state)
                 if state["bad_evals"] >= cfg.patience:
                     stop_reason, stopped = "early stopping on validation loss", True

@@ -11,7 +11,7 @@ import torch
 from command_model import data, evaluate, mpc_aware
 from command_model.generate import generate_commands, load_model
 from command_model.tokenizer import COMMAND_TOKEN, EOS_TOKEN, train_tokenizer, wrap
-from command_model.train import TrainConfig, train
+from command_model.train import MIN_VAL_IMPROVEMENT, TrainConfig, record_validation, train
 from protocol import approx
 from tests.test_gpt2 import WIDE_INIT, hf_model, left_pad, reveal_real, secure
 from uav_node import commands as cl
@@ -225,3 +225,12 @@ def test_secure_generation_agrees_with_mpc_aware_plaintext(tiny_run):
     captions = [r["caption"] for r in data.read_jsonl(root / "test.jsonl", limit=4)]
     plain = generate_commands(model, tok, captions)
     assert secure_generate_commands(root / "run", captions, batch_size=4) == plain
+
+
+def test_the_lowest_validation_loss_is_kept_but_only_a_real_gain_resets_the_patience():
+    state = {"best_val": float("inf"), "bad_evals": 0}
+    assert record_validation(state, 0.0130) and state["bad_evals"] == 0
+    assert not record_validation(state, 0.0131) and state["bad_evals"] == 1
+    assert record_validation(state, 0.0130 - MIN_VAL_IMPROVEMENT / 2)  # lower, kept, but no real gain
+    assert state["best_val"] == 0.0130 - MIN_VAL_IMPROVEMENT / 2 and state["bad_evals"] == 2
+    assert record_validation(state, 0.0120) and state["bad_evals"] == 0
