@@ -46,10 +46,9 @@ writes them, so a stage can be rerun from the same generator output:
   hard      hard-example mining: rows of seed 9 (`--seed 9 --n 120000 --heldout 0`; for hard10 seed 10, `--seed 10
   hard10    --n 60000 --heldout 0`; any split, no earlier stage trained on it), scored by the previous model with
             scripts/score_rows.py (`--scores`, one or more files; only the rows scored are drawn from), without
-            seed 0's
-            val/test/heldout captions: every row the model gets wrong (HARD_WRONG_COPIES times), every other row
-            whose least right-token probability is below HARD_MIN_P, and each remaining row with probability
-            HARD_OTHER_KEEP; shuffled with random.Random("privswarm-sft19")
+            seed 0's val/test/heldout captions: every row the model gets wrong (HARD_WRONG_COPIES times), every
+            other row whose least right-token probability is below HARD_MIN_P, and each remaining row with
+            probability HARD_OTHER_KEEP; shuffled with random.Random("privswarm-sft19") (stages 19 and 20: hard)
 
 Each mix is written as DIR/train.jsonl plus seed 0's val.jsonl (early stopping on the same rows every stage).
 
@@ -326,6 +325,7 @@ def twins(seed0: Path, sources: list[Path], mix: TwinMix = TWINS) -> list[dict]:
 
 
 def hard(seed0: Path, source: Path, score_files: list[Path]) -> list[dict]:
+    """The hard mix (module docstring) of `source`'s scored rows."""
     scores = {s["id"]: s for p in score_files for s in _rows(p)}
     held = _held_out(seed0)
     rng = random.Random("privswarm-sft19")
@@ -355,7 +355,7 @@ def main() -> None:
     ap.add_argument("--seed8", type=Path, help="privswarm dataset generate --seed 8 --n 120000 --heldout 0 output")
     ap.add_argument("--seed9", type=Path, help="privswarm dataset generate --seed 9 --n 120000 --heldout 0 output")
     ap.add_argument("--seed10", type=Path, help="privswarm dataset generate --seed 10 --n 60000 --heldout 0 output")
-    ap.add_argument("--scores", type=Path, nargs="+", help="scripts/score_rows.py output on --seed9 train rows")
+    ap.add_argument("--scores", type=Path, nargs="+", help="score_rows.py output (hard, hard10)")
     ap.add_argument("--eval", type=Path, help="the previous default's eval-mpc.json (weighted, fresh, seed2)")
     ap.add_argument("--mix", choices=("weighted", "fresh", "seed2", "seed3", "lowvis", "rules", "speedband",
                                       "hard", "hard10", *TWIN_MIXES), required=True)
