@@ -12,7 +12,9 @@ Moved readings use the generator's own sampling rules and bounds (`scenarios.mis
 the caption grid up to their threshold, speeds and heights THRESHOLD_GAP clear of theirs.  A twin is
 kept only when it is a valid state and the expert's rule for it differs from the source's (for
 COMMAND_FLIPS, its command).  Two flips move the other number of a comparison: the ceiling a roof is
-compared with, and the visibility band whose limit names the Reduce speed command's speed.
+compared with, and the visibility band whose limit names the Reduce speed command's speed.  One (speed_edge)
+leaves the generator's grid on purpose: a speed above its band's limit goes to the limit itself or to a near
+standstill, the two slow-side speeds the generator does not draw.
 """
 
 from __future__ import annotations
@@ -50,6 +52,26 @@ def _ground_speed(rng: random.Random, d: dict) -> bool:
         d["cruise_speed_ms"] = min(d["cruise_speed_ms"], float(rng.randint(1, int(limit))))
     else:
         d["ground_speed_ms"] = grid(rng, limit + THRESHOLD_GAP, MAX_FAST_SPEED_MS)
+    return True
+
+
+# speed_edge: the share of twins slowed to exactly the band's limit; the others go to a near standstill, at most
+# STANDSTILL_MS.  Why these two: they are what a UAV reports after it obeyed "Reduce speed" (it flies at the
+# limit) or while it waits (right of way, hovering), and the generator draws neither on the slow side: its
+# under-limit speeds are whole 1..limit m/s behind a min() (mission_state._visibility), so the limit itself is
+# rare, and transit and return speeds are at least 0.5 m/s.  Stages 20 and 21 answered Reduce speed to every
+# returning caption at 0, 0.1, 0.5 and 4 m/s under a 4 m/s limit (scripts/probe_return.py).
+SPEED_EDGE_AT_LIMIT_SHARE = 0.5
+STANDSTILL_MS = 1.0
+
+
+def _speed_edge(rng: random.Random, d: dict) -> bool:
+    """Too fast in low visibility: slowed to the band's limit exactly, or to nearly a standstill."""
+    limit = expert.visibility_speed_limit(d["visibility_pct"])
+    if limit is None or Phase(d["phase"]) in _GROUNDED or d["ground_speed_ms"] <= limit:
+        return False
+    d["ground_speed_ms"] = limit if rng.random() < SPEED_EDGE_AT_LIMIT_SHARE else grid(rng, 0.0, STANDSTILL_MS)
+    d["cruise_speed_ms"] = min(d["cruise_speed_ms"], limit)
     return True
 
 
@@ -159,7 +181,7 @@ def _speed_band(rng: random.Random, d: dict) -> bool:
 # The thresholded readings a twin may move, by name.
 FLIPS: dict[str, Callable[[random.Random, dict], bool]] = {
     "ground_speed": _ground_speed, "visibility": _visibility, "battery": _battery, "link": _link, "roof": _roof,
-    "ceiling": _ceiling, "speed_band": _speed_band,
+    "ceiling": _ceiling, "speed_band": _speed_band, "speed_edge": _speed_edge,
 }
 # Flips kept when the expert's command changes under the same rule (a twin of any other flip must change the rule).
 COMMAND_FLIPS = frozenset({"speed_band"})

@@ -8,7 +8,7 @@ import random
 import pytest
 
 from scenarios import expert
-from scenarios.counterfactual import COMMAND_FLIPS, FLIPS, twin
+from scenarios.counterfactual import COMMAND_FLIPS, FLIPS, STANDSTILL_MS, twin
 from scenarios.dataset import write_dataset
 from scenarios.mission_state import (
     CEILINGS,
@@ -25,11 +25,13 @@ from uav_node.commands import render, to_json
 # The MissionState fields each flip may change.
 CHANGED_FIELDS = {"ground_speed": {"ground_speed_ms", "cruise_speed_ms"}, "visibility": {"visibility_pct"},
                   "battery": {"battery_pct"}, "link": {"link_pct"}, "roof": {"obstacle"}, "ceiling": {"ceiling_m"},
-                  "speed_band": {"visibility_pct"}}
+                  "speed_band": {"visibility_pct"}, "speed_edge": {"ground_speed_ms", "cruise_speed_ms"}}
 # The reading each flip moves, to check it is moved both up and down across its threshold.
 READING = {"ground_speed": lambda s: s.ground_speed_ms, "visibility": lambda s: s.visibility_pct,
            "battery": lambda s: s.battery_pct, "link": lambda s: s.link_pct, "roof": lambda s: s.obstacle.height_m,
-           "ceiling": lambda s: s.ceiling_m, "speed_band": lambda s: s.visibility_pct}
+           "ceiling": lambda s: s.ceiling_m, "speed_band": lambda s: s.visibility_pct,
+           "speed_edge": lambda s: s.ground_speed_ms}
+ONE_WAY_FLIPS = {"speed_edge": False}  # flips that move their reading one way only: up (True) or down (False)
 
 
 def _states(n: int) -> list[MissionState]:
@@ -43,7 +45,7 @@ def _band(value: float, thresholds: tuple[float, ...]) -> int:
 
 def _crossed(flip: str, a: MissionState, b: MissionState) -> bool:
     """Whether the flipped reading lies on the other side of (one of) its thresholds in b."""
-    if flip == "ground_speed":
+    if flip in ("ground_speed", "speed_edge"):
         limit = expert.visibility_speed_limit(a.visibility_pct)
         return (a.ground_speed_ms > limit) != (b.ground_speed_ms > limit)
     if flip in ("visibility", "speed_band"):
@@ -85,10 +87,17 @@ def test_a_twin_moves_only_its_reading_across_the_threshold_and_changes_the_rule
             limit = moved.ceiling_m - expert.CLIMB_MARGIN_M
             assert abs(moved.obstacle.height_m - limit) >= THRESHOLD_GAP
             assert moved.obstacle.height_m <= limit + MAX_ROOF_OVER_LIMIT_M
+        if flip == "speed_edge":  # at the limit itself or a near standstill, never between
+            limit = expert.visibility_speed_limit(moved.visibility_pct)
+            assert moved.ground_speed_ms == limit or moved.ground_speed_ms <= STANDSTILL_MS
+            assert moved.cruise_speed_ms <= limit
         if flip == "roof":
             assert {k for k in before["obstacle"] if before["obstacle"][k] != after["obstacle"][k]} == {"height_m"}
     assert made >= 15, f"only {made} twins for {flip} in 600 states"
-    assert directions == {True, False}, f"{flip} was only moved one way"
+    if flip in ONE_WAY_FLIPS:
+        assert directions == {ONE_WAY_FLIPS[flip]}, f"{flip} was moved the wrong way"
+    else:
+        assert directions == {True, False}, f"{flip} was only moved one way"
 
 
 def _returning_in_fog(speed: float) -> MissionState:
@@ -108,6 +117,17 @@ def test_the_returning_pair_the_model_confused_is_reduce_speed_one_side_and_retu
     assert expert.decide(slow).rule == "mission_end"
     back = twin(slow, "ground_speed", random.Random(2))
     assert back is not None and back.ground_speed_ms >= 4.0 + 2.0 and expert.decide(back).rule == "slow"
+
+
+def test_a_speed_edge_twin_of_a_fast_return_goes_home_at_the_limit_or_from_a_standstill():
+    fast = _returning_in_fog(9.0)
+    speeds = set()
+    for i in range(40):
+        slow = twin(fast, "speed_edge", random.Random(i))
+        assert slow is not None and expert.decide(slow).rule == "mission_end"
+        speeds.add(slow.ground_speed_ms)
+    assert 4.0 in speeds and any(s < 1.0 for s in speeds) and max(speeds) == 4.0
+    assert twin(_returning_in_fog(3.0), "speed_edge", random.Random(0)) is None  # already under the limit
 
 
 def test_no_twin_where_the_reading_has_no_threshold_or_does_not_matter():

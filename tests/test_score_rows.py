@@ -8,7 +8,10 @@ import pytest
 
 from command_model import DEFAULT_MODEL_DIR
 from command_model.generate import generate_commands, load_model
+from scenarios import expert
+from scenarios.counterfactual import STANDSTILL_MS
 from scenarios.dataset import generate, write_dataset
+from scenarios.mission_state import MissionState
 from tests.scripts import load_script
 from uav_node import commands as cl
 
@@ -63,3 +66,27 @@ def test_the_hard_mix_keeps_wrong_rows_twice_near_misses_once_and_leaves_out_hel
     sure = [r for i, r in enumerate(train[:300]) if i % 10 > 1 and r["caption"] not in held]
     kept = sum(r["id"] in count for r in sure) / len(sure)
     assert 0.1 < kept < 0.45  # about HARD_OTHER_KEEP of the rows the model is sure of
+
+
+def test_the_hard11_mix_adds_slow_rows_paired_with_twins_at_the_limit_or_standing_still(tmp_path):
+    write_dataset(tmp_path / "seed0", n=200, seed=0, heldout=20)
+    write_dataset(tmp_path / "seed11", n=1500, seed=11, heldout=0)
+    train = [json.loads(line) for line in (tmp_path / "seed11" / "train.jsonl").read_text().splitlines()]
+    sft_mix = load_script("sft_mix")
+    scores = [{"id": r["id"], "exact": i % 10 != 0, "min_p": 0.999, "nll": 0.0} for i, r in enumerate(train)]
+    (tmp_path / "s.jsonl").write_text("".join(json.dumps(s) + "\n" for s in scores))
+    rows = sft_mix.hard_with_speed_edges(tmp_path / "seed0", tmp_path / "seed11", [tmp_path / "s.jsonl"])
+    hard = sft_mix.hard(tmp_path / "seed0", tmp_path / "seed11", [tmp_path / "s.jsonl"])
+    twins = [r for r in rows if r["id"].startswith("t")]
+    rest = [r for r in rows if not r["id"].startswith("t")]
+    assert twins and len(rest) == len(hard) + len(twins)  # every twin comes with its source row
+    by_id = {r["id"]: r for r in train}
+    for t in twins:
+        source = MissionState.model_validate(by_id[t["id"][1:]]["state"])
+        moved = MissionState.model_validate(t["state"])
+        limit = expert.visibility_speed_limit(moved.visibility_pct)
+        assert expert.decide(source).rule == "slow" and moved.ground_speed_ms <= limit < source.ground_speed_ms
+        assert moved.ground_speed_ms == limit or moved.ground_speed_ms <= STANDSTILL_MS
+        assert t["command"] == cl.render(expert.decide(moved).command)
+    head = sorted(r["id"] for r in rows[:len(hard)])
+    assert head != sorted(r["id"] for r in hard)  # shuffled together: the pairs are not just appended
