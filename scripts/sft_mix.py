@@ -43,17 +43,16 @@ writes them, so a stage can be rerun from the same generator output:
   twins3    expert rule with a copy whose one thresholded reading moved across its threshold, relabelled and
   twins4    captioned afresh, plus a share of unpaired rows; TWINS .. TWINS5 below say which rows and why
   twins5
-  hard      hard-example mining: rows of seed 9 (`--seed 9 --n 120000 --heldout 0`; for hard10 seed 10 and for
-  hard10    hard11 seed 11, each `--n 60000 --heldout 0`; any split, no earlier stage trained on it), scored by the
-  hard11    previous model with scripts/score_rows.py (`--scores`, one or more files; only the rows scored are
-            drawn from), without
-            seed 0's val/test/heldout captions: every row the model gets wrong (HARD_WRONG_COPIES times), every
-            other row whose least right-token probability is below HARD_MIN_P, and each remaining row with
-            probability HARD_OTHER_KEEP; shuffled with random.Random("privswarm-sft19") (stages 19 and 20: hard;
-            stage 21: hard10). hard11 (stage 22) adds speed-edge pairs (SPEED_EDGES): seed 11's train rows of
-            the "slow" rule, each with probability SPEED_EDGE_KEEP paired with its twin slowed to the band's
-            limit or to a near standstill (`scenarios.counterfactual`'s speed_edge), all shuffled together with
-            random.Random("privswarm-sft22")
+  hard      hard-example mining: rows of seed 9 (`--seed 9 --n 120000 --heldout 0`; for hard10, hard11 and hard12
+  hard10    seeds 10, 11 and 12, each `--n 60000 --heldout 0`; any split, no earlier stage trained on it), scored by
+  hard11    the previous model with scripts/score_rows.py (`--scores`, one or more files; only the rows scored are
+  hard12    drawn from), without seed 0's val/test/heldout captions: every row the model gets wrong
+            (HARD_WRONG_COPIES times), every other row whose least right-token probability is below HARD_MIN_P,
+            and each remaining row with probability HARD_OTHER_KEEP; shuffled with random.Random("privswarm-sft19")
+            (stages 19 and 20: hard; stage 21: hard10). hard11 (stage 22) and hard12 (stage 23, not shipped) add
+            speed-edge pairs (SPEED_EDGES): the source's train rows of the "slow" rule, each with probability
+            SPEED_EDGE_KEEP paired with its twin slowed to the band's limit or to a near standstill
+            (`scenarios.counterfactual`'s speed_edge), all shuffled together with random.Random("privswarm-sft22")
 
 Each mix is written as DIR/train.jsonl plus seed 0's val.jsonl (early stopping on the same rows every stage).
 
@@ -158,7 +157,7 @@ TWINS5 = TwinMix(keep={**TWINS4.keep, **{rule: 0.12 for rule in _TASK_RULES}}, d
 HARD_MIN_P = 0.9
 HARD_WRONG_COPIES = 2  # the rows it gets wrong, seen twice in the epoch
 HARD_OTHER_KEEP = 0.25  # rows it is sure of, so what it gets right is not forgotten
-HARD_MIXES = ("hard", "hard10", "hard11")  # the same rule, each on a generator output of its own
+HARD_MIXES = ("hard", "hard10", "hard11", "hard12")  # the same rule, each on a generator output of its own
 # Stage 22 (from stage 21, 95.13 %): stages 20 and 21 answered Reduce speed to every short returning-in-fog
 # caption at 0, 0.1, 0.5 or 4 m/s under a 4 m/s limit (scripts/probe_return.py: 48 of 96 under the limit right,
 # stage 16 67), speeds the generator does not draw on the slow side. hard11 pairs "slow" rows with such twins.
@@ -375,7 +374,8 @@ def main() -> None:
     ap.add_argument("--seed9", type=Path, help="privswarm dataset generate --seed 9 --n 120000 --heldout 0 output")
     ap.add_argument("--seed10", type=Path, help="privswarm dataset generate --seed 10 --n 60000 --heldout 0 output")
     ap.add_argument("--seed11", type=Path, help="privswarm dataset generate --seed 11 --n 60000 --heldout 0 output")
-    ap.add_argument("--scores", type=Path, nargs="+", help="score_rows.py output (hard, hard10, hard11)")
+    ap.add_argument("--seed12", type=Path, help="privswarm dataset generate --seed 12 --n 60000 --heldout 0 output")
+    ap.add_argument("--scores", type=Path, nargs="+", help="score_rows.py output (the hard mixes)")
     ap.add_argument("--eval", type=Path, help="the previous default's eval-mpc.json (weighted, fresh, seed2)")
     ap.add_argument("--mix", choices=("weighted", "fresh", "seed2", "seed3", "lowvis", "rules", "speedband",
                                       *HARD_MIXES, *TWIN_MIXES), required=True)
@@ -383,7 +383,8 @@ def main() -> None:
     a = ap.parse_args()
     sources = {"seed2": "seed2", "seed3": "seed3", "lowvis": "seed4", "rules": "seed5", "speedband": "seed6",
                "twins": "seed6", "twins2": "seed6", "twins3": "seed6", "twins4": "seed7", "twins5": "seed8",
-               "hard": "seed9", "hard10": "seed10", "hard11": "seed11"}
+               "hard": "seed9", "hard10": "seed10", "hard11": "seed11",
+               "hard12": "seed12"}
     source = sources.get(a.mix, "seed1")
     if getattr(a, source) is None:
         ap.error(f"--mix {a.mix} needs --{source}")
@@ -391,8 +392,8 @@ def main() -> None:
         ap.error(f"--mix {a.mix} needs --eval")
     if a.mix in HARD_MIXES and not a.scores:
         ap.error(f"--mix {a.mix} needs --scores")
-    if a.mix == "hard11":
-        rows = hard_with_speed_edges(a.seed0, a.seed11, a.scores)
+    if a.mix in ("hard11", "hard12"):
+        rows = hard_with_speed_edges(a.seed0, getattr(a, source), a.scores)
     elif a.mix in HARD_MIXES:
         rows = hard(a.seed0, getattr(a, source), a.scores)
     elif a.mix == "seed3":

@@ -16,12 +16,12 @@ from uav_node import commands as cl
 MAX_SHIPPED_MB = 20.0  # the issue's bound on what the repository carries
 FRESH_SEED = 987  # not the dataset's seed 0: captions the model has not been trained on
 FRESH_SAMPLES = 120
-# A regression guard, not the target: the shipped model (stage 20) measures its model card's exact match on the
-# 3000-caption test split (dataset generator v3) and 95.8 % (115) on these 120 fresh captions, as stage 16 did.
+# A regression guard, not the target: the shipped model (stage 22) measures its model card's exact match on the
+# 3000-caption test split (dataset generator v3) and 96.7 % (116) on these 120 fresh captions (stages 16 and 20: 115).
 # An untrained or swapped model scores about 0 %, so this still fails on a broken model or tokenizer.
 MIN_EXACT_MATCH = 0.75
 # The secure demo's formation-change caption with the local time right before the battery: the stage-5 model
-# answered Land for 6 of these 15 (it read the hour as the battery level); stages 7 to 10, 13, 16 and 20 (the
+# answered Land for 6 of these 15 (it read the hour as the battery level); stages 7 to 10, 13, 16, 20 and 22 (the
 # default) answer all 15 right.
 TIME_BEFORE_BATTERY = [
     f"formation change ordered, NFZ-1 active but off the route, local time {hour}:37, {battery}% battery, "
@@ -29,10 +29,12 @@ TIME_BEFORE_BATTERY = [
     for hour in ("09", "13", "14", "16", "21") for battery in (33, 40, 50)]
 MIN_TIME_BEFORE_BATTERY_RIGHT = 13  # of 15: a margin for a retrained model, well above the previous default's 9
 # scripts/probe_return.py's short returning-in-fog captions: stage 10 answered Reduce speed to all 96 under the
-# limit (the urban-8 stuck return), stage 13 got 63 of them and stage 16 67, both 48 of the 48 above. Stage 20 (the
-# default, hard-example mining on the generator's rows, which are longer) fell back to 48 under the limit, this
-# bound (48 of 48 above); its least first-token margin on the probes is 0.2 nats, far above float noise.
-MIN_RETURN_UNDER_LIMIT_RIGHT = 48  # of 96
+# limit (the urban-8 stuck return), stage 13 got 63 of them and stage 16 67, both 48 of the 48 above. Stages 20
+# and 21 (hard-example mining on the generator's rows) fell back to 48, wrong at 0, 0.1, 0.5 and 4 m/s. Stage 22 (the
+# default: mining plus twins slowed to the band's limit or a near standstill) gets 72, and 48 of 48 above. Its least
+# first-token margin on the probes is 0.012 nats (9 of 144 within 0.1), far above float noise (~1e-5): this bound
+# leaves 8 probes to a retrained model and fails on a return to stage 20's 48.
+MIN_RETURN_UNDER_LIMIT_RIGHT = 64  # of 96
 MIN_SLOW_ABOVE_LIMIT_RIGHT = 44  # of 48: right on one side must not come from always saying Return to home
 
 
