@@ -160,7 +160,7 @@ HARD_OTHER_KEEP = 0.25  # rows it is sure of, so what it gets right is not forgo
 HARD_MIXES = ("hard", "hard10", "hard11", "hard12")  # the same rule, each on a generator output of its own
 # Stage 22 (from stage 21, 95.13 %): stages 20 and 21 answered Reduce speed to every short returning-in-fog
 # caption at 0, 0.1, 0.5 or 4 m/s under a 4 m/s limit (scripts/probe_return.py: 48 of 96 under the limit right,
-# stage 16 67), speeds the generator does not draw on the slow side. hard11 pairs "slow" rows with such twins.
+# stage 16 67), speeds the generator does not draw on the slow side. hard11 and hard12 pair "slow" rows with such twins.
 SPEED_EDGE_KEEP = 0.25
 SPEED_EDGES = TwinMix(keep={"slow": SPEED_EDGE_KEEP}, default_keep=0.0, other_keep=0.0, rng="privswarm-sft22",
                       only_first=frozenset({"slow"}), flips=("speed_edge",), first={"slow": ("speed_edge",)})
@@ -354,7 +354,7 @@ def hard(seed0: Path, source: Path, score_files: list[Path]) -> list[dict]:
 
 
 def hard_with_speed_edges(seed0: Path, source: Path, score_files: list[Path]) -> list[dict]:
-    """The hard11 mix: the hard mix of `source` plus its slow rows' speed-edge pairs, shuffled together."""
+    """The hard11 and hard12 mixes: the hard mix of `source` plus its slow rows' speed-edge pairs, shuffled together."""
     rows = hard(seed0, source, score_files) + twins(seed0, [source], SPEED_EDGES)
     random.Random("privswarm-sft22").shuffle(rows)
     return rows
@@ -383,8 +383,7 @@ def main() -> None:
     a = ap.parse_args()
     sources = {"seed2": "seed2", "seed3": "seed3", "lowvis": "seed4", "rules": "seed5", "speedband": "seed6",
                "twins": "seed6", "twins2": "seed6", "twins3": "seed6", "twins4": "seed7", "twins5": "seed8",
-               "hard": "seed9", "hard10": "seed10", "hard11": "seed11",
-               "hard12": "seed12"}
+               "hard": "seed9", "hard10": "seed10", "hard11": "seed11", "hard12": "seed12"}
     source = sources.get(a.mix, "seed1")
     if getattr(a, source) is None:
         ap.error(f"--mix {a.mix} needs --{source}")

@@ -32,8 +32,8 @@ MIN_TIME_BEFORE_BATTERY_RIGHT = 13  # of 15: a margin for a retrained model, wel
 # limit (the urban-8 stuck return), stage 13 got 63 of them and stage 16 67, both 48 of the 48 above. Stages 20
 # and 21 (hard-example mining on the generator's rows) fell back to 48, wrong at 0, 0.1, 0.5 and 4 m/s. Stage 22 (the
 # default: mining plus twins slowed to the band's limit or a near standstill) gets 72, and 48 of 48 above. Its least
-# first-token margin on the probes is 0.012 nats (9 of 144 within 0.1), far above float noise (~1e-5): this bound
-# leaves 8 probes to a retrained model and fails on a return to stage 20's 48.
+# first-token margin on the probes is 0.012 nats (9 of 144 within 0.1). This bound leaves 8 probes of slack for
+# float noise or a retrained model, and fails on a return to stage 20's 48.
 MIN_RETURN_UNDER_LIMIT_RIGHT = 64  # of 96
 MIN_SLOW_ABOVE_LIMIT_RIGHT = 44  # of 48: right on one side must not come from always saying Return to home
 
