@@ -157,13 +157,22 @@ TWINS5 = TwinMix(keep={**TWINS4.keep, **{rule: 0.12 for rule in _TASK_RULES}}, d
 HARD_MIN_P = 0.9
 HARD_WRONG_COPIES = 2  # the rows it gets wrong, seen twice in the epoch
 HARD_OTHER_KEEP = 0.25  # rows it is sure of, so what it gets right is not forgotten
-HARD_MIXES = ("hard", "hard10", "hard11", "hard12")  # the same rule, each on a generator output of its own
+HARD_MIXES = ("hard", "hard10", "hard11", "hard12", "hard13")  # the same rule, each on a generator output of its own
 # Stage 22 (from stage 21, 95.13 %): stages 20 and 21 answered Reduce speed to every short returning-in-fog
 # caption at 0, 0.1, 0.5 or 4 m/s under a 4 m/s limit (scripts/probe_return.py: 48 of 96 under the limit right,
 # stage 16 67), speeds the generator does not draw on the slow side. hard11 and hard12 pair "slow" rows with such twins.
 SPEED_EDGE_KEEP = 0.25
 SPEED_EDGES = TwinMix(keep={"slow": SPEED_EDGE_KEEP}, default_keep=0.0, other_keep=0.0, rng="privswarm-sft22",
                       only_first=frozenset({"slow"}), flips=("speed_edge",), first={"slow": ("speed_edge",)})
+# Stage 24 (from stage 22, 95.53 %): its weakest rules were Detour (86.1 %: over a building whose roof +
+# CLIMB_MARGIN_M is above the ceiling it said Climb to 25 of the 77 such test rows) and Lost link (66.2 %).
+# hard13 adds to the hard11 rule every building Detour row with its roof or ceiling twin (a climb), climbs at
+# ROOF_CLIMB_KEEP (the source has three climbs to a building detour), and every Lost link row with its link twin.
+ROOF_CLIMB_KEEP = 0.3
+EDGES13 = TwinMix(keep={"detour": 1.0, "climb": ROOF_CLIMB_KEEP, "lost_link": 1.0}, default_keep=0.0, other_keep=0.0,
+                  rng="privswarm-sft24", only_first=frozenset({"detour", "climb", "lost_link"}),
+                  flips=("roof", "ceiling", "link"),
+                  first={"detour": ("ceiling", "roof"), "climb": ("ceiling", "roof"), "lost_link": ("link",)})
 TWIN_MIXES = {"twins": TWINS, "twins2": TWINS2, "twins3": TWINS3, "twins4": TWINS4, "twins5": TWINS5}
 
 
@@ -360,6 +369,13 @@ def hard_with_speed_edges(seed0: Path, source: Path, score_files: list[Path]) ->
     return rows
 
 
+def hard_with_edges(seed0: Path, source: Path, score_files: list[Path]) -> list[dict]:
+    """The hard13 mix: hard_with_speed_edges plus the EDGES13 pairs of `source`, shuffled together."""
+    rows = hard_with_speed_edges(seed0, source, score_files) + twins(seed0, [source], EDGES13)
+    random.Random("privswarm-sft24").shuffle(rows)
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seed0", type=Path, required=True, help="privswarm dataset generate --seed 0 output")
@@ -375,6 +391,7 @@ def main() -> None:
     ap.add_argument("--seed10", type=Path, help="privswarm dataset generate --seed 10 --n 60000 --heldout 0 output")
     ap.add_argument("--seed11", type=Path, help="privswarm dataset generate --seed 11 --n 60000 --heldout 0 output")
     ap.add_argument("--seed12", type=Path, help="privswarm dataset generate --seed 12 --n 60000 --heldout 0 output")
+    ap.add_argument("--seed13", type=Path, help="privswarm dataset generate --seed 13 --n 60000 --heldout 0 output")
     ap.add_argument("--scores", type=Path, nargs="+", help="score_rows.py output (the hard mixes)")
     ap.add_argument("--eval", type=Path, help="the previous default's eval-mpc.json (weighted, fresh, seed2)")
     ap.add_argument("--mix", choices=("weighted", "fresh", "seed2", "seed3", "lowvis", "rules", "speedband",
@@ -383,7 +400,8 @@ def main() -> None:
     a = ap.parse_args()
     sources = {"seed2": "seed2", "seed3": "seed3", "lowvis": "seed4", "rules": "seed5", "speedband": "seed6",
                "twins": "seed6", "twins2": "seed6", "twins3": "seed6", "twins4": "seed7", "twins5": "seed8",
-               "hard": "seed9", "hard10": "seed10", "hard11": "seed11", "hard12": "seed12"}
+               "hard": "seed9", "hard10": "seed10", "hard11": "seed11", "hard12": "seed12",
+               "hard13": "seed13"}
     source = sources.get(a.mix, "seed1")
     if getattr(a, source) is None:
         ap.error(f"--mix {a.mix} needs --{source}")
@@ -391,7 +409,9 @@ def main() -> None:
         ap.error(f"--mix {a.mix} needs --eval")
     if a.mix in HARD_MIXES and not a.scores:
         ap.error(f"--mix {a.mix} needs --scores")
-    if a.mix in ("hard11", "hard12"):
+    if a.mix == "hard13":
+        rows = hard_with_edges(a.seed0, a.seed13, a.scores)
+    elif a.mix in ("hard11", "hard12"):
         rows = hard_with_speed_edges(a.seed0, getattr(a, source), a.scores)
     elif a.mix in HARD_MIXES:
         rows = hard(a.seed0, getattr(a, source), a.scores)

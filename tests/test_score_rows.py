@@ -90,3 +90,36 @@ def test_the_hard11_mix_adds_slow_rows_paired_with_twins_at_the_limit_or_standin
         assert t["command"] == cl.render(expert.decide(moved).command)
     head = sorted(r["id"] for r in rows[:len(hard)])
     assert head != sorted(r["id"] for r in hard)  # shuffled together: the pairs are not just appended
+
+
+def test_the_hard13_mix_adds_roof_and_lost_link_pairs_across_their_thresholds(tmp_path):
+    write_dataset(tmp_path / "seed0", n=200, seed=0, heldout=20)
+    write_dataset(tmp_path / "seed13", n=1500, seed=13, heldout=0)
+    train = [json.loads(line) for line in (tmp_path / "seed13" / "train.jsonl").read_text().splitlines()]
+    sft_mix = load_script("sft_mix")
+    scores = [{"id": r["id"], "exact": True, "min_p": 0.999, "nll": 0.0} for r in train]
+    (tmp_path / "s.jsonl").write_text("".join(json.dumps(s) + "\n" for s in scores))
+    rows = sft_mix.hard_with_edges(tmp_path / "seed0", tmp_path / "seed13", [tmp_path / "s.jsonl"])
+    by_id = {r["id"]: r for r in train}
+    rule_of = {i: expert.decide(MissionState.model_validate(r["state"])).rule for i, r in by_id.items()}
+    twins = [r for r in rows if r["id"].startswith("t")]
+    kept = {r["id"] for r in rows}
+    assert all(t["id"][1:] in kept for t in twins)  # every twin comes with its source row
+    seen = {"detour": 0, "climb": 0, "lost_link": 0}
+    for t in twins:
+        source = MissionState.model_validate(by_id[t["id"][1:]]["state"])
+        moved = MissionState.model_validate(t["state"])
+        before, after = rule_of[t["id"][1:]], expert.decide(moved)
+        assert t["command"] == cl.render(after.command) and after.rule != before
+        if before in ("detour", "climb"):
+            assert {before, after.rule} == {"detour", "climb"}  # only the roof or the ceiling moved
+            assert moved.obstacle.height_m != source.obstacle.height_m or moved.ceiling_m != source.ceiling_m
+        elif before == "lost_link":
+            assert moved.link_pct > source.link_pct
+        if before in seen:
+            seen[before] += 1
+    building_detours = [i for i, r in by_id.items() if rule_of[i] == "detour" and r["state"]["obstacle"]
+                        and r["state"]["obstacle"]["kind"] == "building"]
+    paired = {t["id"][1:] for t in twins}
+    assert sum(i in paired for i in building_detours) >= 0.8 * len(building_detours)  # EDGES13 keeps them all
+    assert seen["climb"] > 0 and seen["lost_link"] > 0
