@@ -12,9 +12,10 @@ Moved readings use the generator's own sampling rules and bounds (`scenarios.mis
 the caption grid up to their threshold, speeds and heights THRESHOLD_GAP clear of theirs.  A twin is
 kept only when it is a valid state and the expert's rule for it differs from the source's (for
 COMMAND_FLIPS, its command).  Two flips move the other number of a comparison: the ceiling a roof is
-compared with, and the visibility band whose limit names the Reduce speed command's speed.  One (speed_edge)
-leaves the generator's grid on purpose: a speed above its band's limit goes to the limit itself or to a near
-standstill, the two slow-side speeds the generator does not draw.
+compared with, and the visibility band whose limit names the Reduce speed command's speed.  Two leave the
+generator's grid on purpose: speed_edge (a speed above its band's limit goes to the limit itself or to a near
+standstill, the two slow-side speeds the generator does not draw) and roof_digits (a 1x m roof becomes a 1x0..1x9 m
+one, or back, past the generator's tallest roof if need be).
 """
 
 from __future__ import annotations
@@ -132,6 +133,53 @@ def _roof(rng: random.Random, d: dict) -> bool:
     return True
 
 
+# A roof of 1x m and one of 1x0..1x9 m differ by one trailing digit in the caption (stage 24 said Detour to 12..19 m
+# roofs, stage 22 Climb to 148 m ones): the only three-digit roofs the generator draws start with a 1.
+PREFIX_DIGIT = 1
+
+
+def _roof_digits(rng: random.Random, d: dict) -> bool:
+    """A building ahead: a 1x m roof a climb clears becomes a 1x0..1x9 m one it does not, or back (a digit fewer).
+
+    It may leave the generator's MAX_ROOF_OVER_LIMIT_M on purpose (a 13 m roof under a 60 m ceiling becomes a
+    130..139 m one): what the pair shows is the trailing digit, not the distance to the limit.
+    """
+    obs = d.get("obstacle")
+    if obs is None or obs["kind"] != ObstacleKind.BUILDING.value or obs["height_m"] != int(obs["height_m"]):
+        return False
+    height, limit = int(obs["height_m"]), d["ceiling_m"] - expert.CLIMB_MARGIN_M
+    if 10 * PREFIX_DIGIT <= height < 10 * (PREFIX_DIGIT + 1) and height <= limit:
+        options = [10 * height + k for k in range(10) if 10 * height + k >= limit + THRESHOLD_GAP]
+    elif 100 * PREFIX_DIGIT <= height < 100 * (PREFIX_DIGIT + 1) and height > limit:
+        options = [h for h in (height // 10,) if MIN_BUILDING_M <= h <= limit - THRESHOLD_GAP]
+    else:
+        return False
+    if not options:
+        return False
+    d["obstacle"] = {**obs, "height_m": float(rng.choice(options))}
+    return True
+
+
+def _roof_near(rng: random.Random, d: dict) -> bool:
+    """A building ahead: its roof moved just across the climb limit, within NEAR_THRESHOLD_BAND of it.
+
+    Why: the roof flip draws the other side over the generator's whole range, and stage 24's errors sat near the
+    limit (Detour to 92..107 m roofs under a 120 m ceiling, a climb limit of 110 m).
+    """
+    obs = d.get("obstacle")
+    if obs is None or obs["kind"] != ObstacleKind.BUILDING.value:
+        return False
+    limit = d["ceiling_m"] - expert.CLIMB_MARGIN_M
+    if obs["height_m"] <= limit:
+        low, high = limit + THRESHOLD_GAP, limit + NEAR_THRESHOLD_BAND
+    else:
+        low, high = max(MIN_BUILDING_M, limit - NEAR_THRESHOLD_BAND), limit - THRESHOLD_GAP
+    if low > high:
+        return False
+    d["obstacle"] = {**obs, "height_m": float(rng.randint(int(low), int(high)))}
+    return True
+
+
 def _ceiling(rng: random.Random, d: dict) -> bool:
     """A building ahead: the same roof under another of the generator's ceilings, on the other side of the climb.
 
@@ -181,7 +229,8 @@ def _speed_band(rng: random.Random, d: dict) -> bool:
 # The thresholded readings a twin may move, by name.
 FLIPS: dict[str, Callable[[random.Random, dict], bool]] = {
     "ground_speed": _ground_speed, "visibility": _visibility, "battery": _battery, "link": _link, "roof": _roof,
-    "ceiling": _ceiling, "speed_band": _speed_band, "speed_edge": _speed_edge,
+    "ceiling": _ceiling, "speed_band": _speed_band, "speed_edge": _speed_edge, "roof_digits": _roof_digits,
+    "roof_near": _roof_near,
 }
 # Flips kept when the expert's command changes under the same rule (a twin of any other flip must change the rule).
 COMMAND_FLIPS = frozenset({"speed_band"})

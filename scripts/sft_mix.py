@@ -157,7 +157,8 @@ TWINS5 = TwinMix(keep={**TWINS4.keep, **{rule: 0.12 for rule in _TASK_RULES}}, d
 HARD_MIN_P = 0.9
 HARD_WRONG_COPIES = 2  # the rows it gets wrong, seen twice in the epoch
 HARD_OTHER_KEEP = 0.25  # rows it is sure of, so what it gets right is not forgotten
-HARD_MIXES = ("hard", "hard10", "hard11", "hard12", "hard13")  # the same rule, each on a generator output of its own
+# The same rule, each on a generator output of its own (hard13d: hard13's output with more pairs).
+HARD_MIXES = ("hard", "hard10", "hard11", "hard12", "hard13", "hard13d")
 # Stage 22 (from stage 21, 95.13 %): stages 20 and 21 answered Reduce speed to every short returning-in-fog
 # caption at 0, 0.1, 0.5 or 4 m/s under a 4 m/s limit (scripts/probe_return.py: 48 of 96 under the limit right,
 # stage 16 67), speeds the generator does not draw on the slow side. hard11 and hard12 pair "slow" rows with such twins.
@@ -173,6 +174,18 @@ EDGES13 = TwinMix(keep={"detour": 1.0, "climb": ROOF_CLIMB_KEEP, "lost_link": 1.
                   rng="privswarm-sft24", only_first=frozenset({"detour", "climb", "lost_link"}),
                   flips=("roof", "ceiling", "link"),
                   first={"detour": ("ceiling", "roof"), "climb": ("ceiling", "roof"), "lost_link": ("link",)})
+# Stage 25 (from stage 22 again): stage 24 (hard13) raised Detour 86.1 -> 90.4 % and Lost link 66.2 -> 70.8 % but
+# dropped Climb 96.2 -> 90.0 %, saying Detour to 12..19 m roofs (read as 1xx m: the generator's only three-digit
+# roofs start with a 1) and to 92..107 m ones under a 120 m ceiling. hard13d adds to hard13 every building Climb and
+# Detour row beside its roof_digits twin (13 m <-> 130..139 m) where it has one, and beside a roof_near twin (the
+# roof just across the climb limit) otherwise, at ROOF_NEAR_CLIMB_KEEP for climbs.
+ROOF_NEAR_CLIMB_KEEP = 0.3
+ROOF_DIGITS = TwinMix(keep={"climb": 1.0, "detour": 1.0}, default_keep=0.0, other_keep=0.0, rng="privswarm-sft25",
+                      only_first=frozenset({"climb", "detour"}), flips=("roof_digits",),
+                      first={"climb": ("roof_digits",), "detour": ("roof_digits",)})
+ROOF_NEAR = TwinMix(keep={"climb": ROOF_NEAR_CLIMB_KEEP, "detour": 1.0}, default_keep=0.0, other_keep=0.0,
+                    rng="privswarm-sft25n", only_first=frozenset({"climb", "detour"}), flips=("roof_near",),
+                    first={"climb": ("roof_near",), "detour": ("roof_near",)})
 TWIN_MIXES = {"twins": TWINS, "twins2": TWINS2, "twins3": TWINS3, "twins4": TWINS4, "twins5": TWINS5}
 
 
@@ -376,6 +389,16 @@ def hard_with_edges(seed0: Path, source: Path, score_files: list[Path]) -> list[
     return rows
 
 
+def hard_with_roof_edges(seed0: Path, source: Path, score_files: list[Path]) -> list[dict]:
+    """The hard13d mix: hard_with_edges plus `source`'s ROOF_DIGITS pairs and, for rows without one, ROOF_NEAR pairs."""
+    digits = twins(seed0, [source], ROOF_DIGITS)
+    paired = {r["id"] for r in digits}
+    near = [r for r in twins(seed0, [source], ROOF_NEAR) if r["id"].removeprefix("t") not in paired]
+    rows = hard_with_edges(seed0, source, score_files) + digits + near
+    random.Random("privswarm-sft25").shuffle(rows)
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seed0", type=Path, required=True, help="privswarm dataset generate --seed 0 output")
@@ -401,7 +424,7 @@ def main() -> None:
     sources = {"seed2": "seed2", "seed3": "seed3", "lowvis": "seed4", "rules": "seed5", "speedband": "seed6",
                "twins": "seed6", "twins2": "seed6", "twins3": "seed6", "twins4": "seed7", "twins5": "seed8",
                "hard": "seed9", "hard10": "seed10", "hard11": "seed11", "hard12": "seed12",
-               "hard13": "seed13"}
+               "hard13": "seed13", "hard13d": "seed13"}
     source = sources.get(a.mix, "seed1")
     if getattr(a, source) is None:
         ap.error(f"--mix {a.mix} needs --{source}")
@@ -411,6 +434,8 @@ def main() -> None:
         ap.error(f"--mix {a.mix} needs --scores")
     if a.mix == "hard13":
         rows = hard_with_edges(a.seed0, a.seed13, a.scores)
+    elif a.mix == "hard13d":
+        rows = hard_with_roof_edges(a.seed0, a.seed13, a.scores)
     elif a.mix in ("hard11", "hard12"):
         rows = hard_with_speed_edges(a.seed0, getattr(a, source), a.scores)
     elif a.mix in HARD_MIXES:

@@ -13,6 +13,7 @@ from scenarios.dataset import write_dataset
 from scenarios.mission_state import (
     CEILINGS,
     MAX_ROOF_OVER_LIMIT_M,
+    NEAR_THRESHOLD_BAND,
     THRESHOLD_GAP,
     MissionState,
     ObstacleKind,
@@ -25,13 +26,16 @@ from uav_node.commands import render, to_json
 # The MissionState fields each flip may change.
 CHANGED_FIELDS = {"ground_speed": {"ground_speed_ms", "cruise_speed_ms"}, "visibility": {"visibility_pct"},
                   "battery": {"battery_pct"}, "link": {"link_pct"}, "roof": {"obstacle"}, "ceiling": {"ceiling_m"},
-                  "speed_band": {"visibility_pct"}, "speed_edge": {"ground_speed_ms", "cruise_speed_ms"}}
+                  "speed_band": {"visibility_pct"}, "speed_edge": {"ground_speed_ms", "cruise_speed_ms"},
+                  "roof_digits": {"obstacle"}, "roof_near": {"obstacle"}}
 # The reading each flip moves, to check it is moved both up and down across its threshold.
 READING = {"ground_speed": lambda s: s.ground_speed_ms, "visibility": lambda s: s.visibility_pct,
            "battery": lambda s: s.battery_pct, "link": lambda s: s.link_pct, "roof": lambda s: s.obstacle.height_m,
            "ceiling": lambda s: s.ceiling_m, "speed_band": lambda s: s.visibility_pct,
-           "speed_edge": lambda s: s.ground_speed_ms}
+           "speed_edge": lambda s: s.ground_speed_ms, "roof_digits": lambda s: s.obstacle.height_m,
+           "roof_near": lambda s: s.obstacle.height_m}
 ONE_WAY_FLIPS = {"speed_edge": False}  # flips that move their reading one way only: up (True) or down (False)
+RARE_FLIPS = {"roof_digits": 1800}  # states to draw for flips with few sources (a 1x m or 1xx m roof), not 600
 
 
 def _states(n: int) -> list[MissionState]:
@@ -65,7 +69,8 @@ def test_a_twin_moves_only_its_reading_across_the_threshold_and_changes_the_rule
     rng = random.Random(f"twins-{flip}")
     made = 0
     directions = set()
-    for state in _states(600):
+    n = RARE_FLIPS.get(flip, 600)
+    for state in _states(n):
         moved = twin(state, flip, rng)
         if moved is None:
             continue
@@ -91,9 +96,15 @@ def test_a_twin_moves_only_its_reading_across_the_threshold_and_changes_the_rule
             limit = expert.visibility_speed_limit(moved.visibility_pct)
             assert moved.ground_speed_ms == limit or moved.ground_speed_ms <= STANDSTILL_MS
             assert moved.cruise_speed_ms <= limit
-        if flip == "roof":
+        if flip in ("roof", "roof_digits", "roof_near"):
             assert {k for k in before["obstacle"] if before["obstacle"][k] != after["obstacle"][k]} == {"height_m"}
-    assert made >= 15, f"only {made} twins for {flip} in 600 states"
+        if flip == "roof_digits":  # one trailing digit more or fewer: 13 m <-> 130..139 m
+            short, long = sorted((int(state.obstacle.height_m), int(moved.obstacle.height_m)))
+            assert 10 <= short <= 19 and long // 10 == short
+        if flip == "roof_near":
+            limit = moved.ceiling_m - expert.CLIMB_MARGIN_M
+            assert THRESHOLD_GAP <= abs(moved.obstacle.height_m - limit) <= NEAR_THRESHOLD_BAND
+    assert made >= 15, f"only {made} twins for {flip} in {n} states"
     if flip in ONE_WAY_FLIPS:
         assert directions == {ONE_WAY_FLIPS[flip]}, f"{flip} was moved the wrong way"
     else:

@@ -11,7 +11,7 @@ from command_model.generate import generate_commands, load_model
 from scenarios import expert
 from scenarios.counterfactual import STANDSTILL_MS
 from scenarios.dataset import generate, write_dataset
-from scenarios.mission_state import MissionState
+from scenarios.mission_state import NEAR_THRESHOLD_BAND, MissionState
 from tests.scripts import load_script
 from uav_node import commands as cl
 
@@ -123,3 +123,34 @@ def test_the_hard13_mix_adds_roof_and_lost_link_pairs_across_their_thresholds(tm
     paired = {t["id"][1:] for t in twins}
     assert sum(i in paired for i in building_detours) >= 0.8 * len(building_detours)  # EDGES13 keeps them all
     assert seen["climb"] > 0 and seen["lost_link"] > 0
+
+
+def test_the_hard13d_mix_adds_digit_pairs_where_a_roof_has_them_and_near_pairs_elsewhere(tmp_path):
+    write_dataset(tmp_path / "seed0", n=200, seed=0, heldout=20)
+    write_dataset(tmp_path / "seed13", n=1500, seed=13, heldout=0)
+    train = [json.loads(line) for line in (tmp_path / "seed13" / "train.jsonl").read_text().splitlines()]
+    sft_mix = load_script("sft_mix")
+    scores = [{"id": r["id"], "exact": True, "min_p": 0.999, "nll": 0.0} for r in train]
+    (tmp_path / "s.jsonl").write_text("".join(json.dumps(s) + "\n" for s in scores))
+    args = (tmp_path / "seed0", tmp_path / "seed13", [tmp_path / "s.jsonl"])
+    rows, base = sft_mix.hard_with_roof_edges(*args), sft_mix.hard_with_edges(*args)
+    by_id = {r["id"]: r for r in train}
+    in_base = {(r["id"], r["caption"]) for r in base}
+    extra = [r for r in rows if (r["id"], r["caption"]) not in in_base]
+    sources = {r["id"][1:] for r in extra if r["id"].startswith("t")}
+    assert len(rows) > len(base) and all(r["id"].startswith("t") or r["id"] in sources for r in extra)
+    kinds = {"digits": set(), "near": set()}
+    for t in (r for r in extra if r["id"].startswith("t")):
+        source = MissionState.model_validate(by_id[t["id"][1:]]["state"])
+        moved = MissionState.model_validate(t["state"])
+        if source.obstacle is None or moved.obstacle == source.obstacle or moved.ceiling_m != source.ceiling_m:
+            raise AssertionError(f"{t['id']} moved more than the roof")
+        short, long = sorted((int(source.obstacle.height_m), int(moved.obstacle.height_m)))
+        limit = moved.ceiling_m - expert.CLIMB_MARGIN_M
+        if 10 <= short <= 19 and long // 10 == short:
+            kinds["digits"].add(t["id"])
+        elif abs(moved.obstacle.height_m - limit) <= NEAR_THRESHOLD_BAND:
+            kinds["near"].add(t["id"])
+        assert t["command"] == cl.render(expert.decide(moved).command)
+    assert kinds["digits"] and kinds["near"]
+    assert not kinds["digits"] & kinds["near"]  # a roof with a digit twin gets no near twin besides
