@@ -53,6 +53,10 @@ writes them, so a stage can be rerun from the same generator output:
             speed-edge pairs (SPEED_EDGES): the source's train rows of the "slow" rule, each with probability
             SPEED_EDGE_KEEP paired with its twin slowed to the band's limit or to a near standstill
             (`scenarios.counterfactual`'s speed_edge), all shuffled together with random.Random("privswarm-sft22")
+  hard13    hard11's rule on seed 13 plus EDGES13 pairs: every building Detour row, ROOF_CLIMB_KEEP of the Climb
+  hard13d   rows and every Lost link row beside its roof or ceiling twin, or its link twin (stage 24); hard13d
+  hard14    (stage 25; hard14 is the same on seed 14, stage 27) adds building Climb and Detour rows beside their
+            roof_digits twin (1x m <-> 1x0..1x9 m) where they have one and a roof_near twin otherwise
 
 Each mix is written as DIR/train.jsonl plus seed 0's val.jsonl (early stopping on the same rows every stage).
 
@@ -158,7 +162,7 @@ HARD_MIN_P = 0.9
 HARD_WRONG_COPIES = 2  # the rows it gets wrong, seen twice in the epoch
 HARD_OTHER_KEEP = 0.25  # rows it is sure of, so what it gets right is not forgotten
 # The same rule, each on a generator output of its own (hard13d: hard13's output with more pairs).
-HARD_MIXES = ("hard", "hard10", "hard11", "hard12", "hard13", "hard13d")
+HARD_MIXES = ("hard", "hard10", "hard11", "hard12", "hard13", "hard13d", "hard14")
 # Stage 22 (from stage 21, 95.13 %): stages 20 and 21 answered Reduce speed to every short returning-in-fog
 # caption at 0, 0.1, 0.5 or 4 m/s under a 4 m/s limit (scripts/probe_return.py: 48 of 96 under the limit right,
 # stage 16 67), speeds the generator does not draw on the slow side. hard11 and hard12 pair "slow" rows with such twins.
@@ -186,6 +190,9 @@ ROOF_DIGITS = TwinMix(keep={"climb": 1.0, "detour": 1.0}, default_keep=0.0, othe
 ROOF_NEAR = TwinMix(keep={"climb": ROOF_NEAR_CLIMB_KEEP, "detour": 1.0}, default_keep=0.0, other_keep=0.0,
                     rng="privswarm-sft25n", only_first=frozenset({"climb", "detour"}), flips=("roof_near",),
                     first={"climb": ("roof_near",), "detour": ("roof_near",)})
+# Stage 27 (from stage 26, the mean of stages 22, 24 and 25: test 95.50 %, dev 95.32 %): hard13d's rule on a new
+# output (seed 14), scored by that mean, so the rows it gets wrong (Climb more than Detour now) are the ones seen
+# twice. Stage 28, the mean of stages 26 and 27, is the shipped default.
 TWIN_MIXES = {"twins": TWINS, "twins2": TWINS2, "twins3": TWINS3, "twins4": TWINS4, "twins5": TWINS5}
 
 
@@ -390,7 +397,8 @@ def hard_with_edges(seed0: Path, source: Path, score_files: list[Path]) -> list[
 
 
 def hard_with_roof_edges(seed0: Path, source: Path, score_files: list[Path]) -> list[dict]:
-    """The hard13d mix: hard_with_edges plus `source`'s ROOF_DIGITS pairs and, for rows without one, ROOF_NEAR pairs."""
+    """The hard13d and hard14 mixes: hard_with_edges plus `source`'s ROOF_DIGITS pairs, and ROOF_NEAR pairs for the
+    building rows without one."""
     digits = twins(seed0, [source], ROOF_DIGITS)
     paired = {r["id"] for r in digits}
     near = [r for r in twins(seed0, [source], ROOF_NEAR) if r["id"].removeprefix("t") not in paired]
@@ -415,6 +423,7 @@ def main() -> None:
     ap.add_argument("--seed11", type=Path, help="privswarm dataset generate --seed 11 --n 60000 --heldout 0 output")
     ap.add_argument("--seed12", type=Path, help="privswarm dataset generate --seed 12 --n 60000 --heldout 0 output")
     ap.add_argument("--seed13", type=Path, help="privswarm dataset generate --seed 13 --n 60000 --heldout 0 output")
+    ap.add_argument("--seed14", type=Path, help="privswarm dataset generate --seed 14 --n 60000 --heldout 0 output")
     ap.add_argument("--scores", type=Path, nargs="+", help="score_rows.py output (the hard mixes)")
     ap.add_argument("--eval", type=Path, help="the previous default's eval-mpc.json (weighted, fresh, seed2)")
     ap.add_argument("--mix", choices=("weighted", "fresh", "seed2", "seed3", "lowvis", "rules", "speedband",
@@ -424,7 +433,7 @@ def main() -> None:
     sources = {"seed2": "seed2", "seed3": "seed3", "lowvis": "seed4", "rules": "seed5", "speedband": "seed6",
                "twins": "seed6", "twins2": "seed6", "twins3": "seed6", "twins4": "seed7", "twins5": "seed8",
                "hard": "seed9", "hard10": "seed10", "hard11": "seed11", "hard12": "seed12",
-               "hard13": "seed13", "hard13d": "seed13"}
+               "hard13": "seed13", "hard13d": "seed13", "hard14": "seed14"}
     source = sources.get(a.mix, "seed1")
     if getattr(a, source) is None:
         ap.error(f"--mix {a.mix} needs --{source}")
@@ -434,8 +443,8 @@ def main() -> None:
         ap.error(f"--mix {a.mix} needs --scores")
     if a.mix == "hard13":
         rows = hard_with_edges(a.seed0, a.seed13, a.scores)
-    elif a.mix == "hard13d":
-        rows = hard_with_roof_edges(a.seed0, a.seed13, a.scores)
+    elif a.mix in ("hard13d", "hard14"):
+        rows = hard_with_roof_edges(a.seed0, getattr(a, source), a.scores)
     elif a.mix in ("hard11", "hard12"):
         rows = hard_with_speed_edges(a.seed0, getattr(a, source), a.scores)
     elif a.mix in HARD_MIXES:

@@ -16,12 +16,13 @@ from uav_node import commands as cl
 MAX_SHIPPED_MB = 20.0  # the issue's bound on what the repository carries
 FRESH_SEED = 987  # not the dataset's seed 0: captions the model has not been trained on
 FRESH_SAMPLES = 120
-# A regression guard, not the target: the shipped model (stage 22) measures its model card's exact match on the
-# 3000-caption test split (dataset generator v3) and 96.7 % (116) on these 120 fresh captions (stages 16 and 20: 115).
+# A regression guard, not the target: the shipped model (stage 28) measures its model card's exact match on the
+# 3000-caption test split (dataset generator v3) and 96.7 % (116) on these 120 fresh captions (stage 22: 116,
+# stages 16 and 20: 115).
 # An untrained or swapped model scores about 0 %, so this still fails on a broken model or tokenizer.
 MIN_EXACT_MATCH = 0.75
 # The secure demo's formation-change caption with the local time right before the battery: the stage-5 model
-# answered Land for 6 of these 15 (it read the hour as the battery level); stages 7 to 10, 13, 16, 20 and 22 (the
+# answered Land for 6 of these 15 (it read the hour as the battery level); stages 7 to 10, 13, 16, 20, 22 and 28 (the
 # default) answer all 15 right.
 TIME_BEFORE_BATTERY = [
     f"formation change ordered, NFZ-1 active but off the route, local time {hour}:37, {battery}% battery, "
@@ -30,11 +31,11 @@ TIME_BEFORE_BATTERY = [
 MIN_TIME_BEFORE_BATTERY_RIGHT = 13  # of 15: a margin for a retrained model, well above the previous default's 9
 # scripts/probe_return.py's short returning-in-fog captions: stage 10 answered Reduce speed to all 96 under the
 # limit (the urban-8 stuck return), stage 13 got 63 of them and stage 16 67, both 48 of the 48 above. Stages 20
-# and 21 (hard-example mining on the generator's rows) fell back to 48, wrong at 0, 0.1, 0.5 and 4 m/s. Stage 22 (the
-# default: mining plus twins slowed to the band's limit or a near standstill) gets 72, and 48 of 48 above. Its least
-# first-token margin on the probes is 0.012 nats (9 of 144 within 0.1). This bound leaves 8 probes of slack for
-# float noise or a retrained model, and fails on a return to stage 20's 48.
-MIN_RETURN_UNDER_LIMIT_RIGHT = 64  # of 96
+# and 21 (hard-example mining on the generator's rows) fell back to 48, wrong at 0, 0.1, 0.5 and 4 m/s. Stage 22
+# (mining plus twins slowed to the band's limit or a near standstill) got 72. Stage 28 (the default, the same mining
+# with roof and link pairs as well) gets 84, wrong only at 4 m/s (the limit itself), and 48 of 48 above. This bound
+# leaves 8 probes of slack for a retrained model, and fails on a return to stage 22's 72.
+MIN_RETURN_UNDER_LIMIT_RIGHT = 76  # of 96
 MIN_SLOW_ABOVE_LIMIT_RIGHT = 44  # of 48: right on one side must not come from always saying Return to home
 
 
