@@ -151,7 +151,7 @@ def _roof_digits(rng: random.Random, d: dict) -> bool:
     if 10 * PREFIX_DIGIT <= height < 10 * (PREFIX_DIGIT + 1) and height <= limit:
         options = [10 * height + k for k in range(10) if 10 * height + k >= limit + THRESHOLD_GAP]
     elif 100 * PREFIX_DIGIT <= height < 100 * (PREFIX_DIGIT + 1) and height > limit:
-        options = [h for h in (height // 10,) if MIN_BUILDING_M <= h <= limit - THRESHOLD_GAP]
+        options = [height // 10] if MIN_BUILDING_M <= height // 10 <= limit - THRESHOLD_GAP else []
     else:
         return False
     if not options:

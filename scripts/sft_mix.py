@@ -161,7 +161,7 @@ TWINS5 = TwinMix(keep={**TWINS4.keep, **{rule: 0.12 for rule in _TASK_RULES}}, d
 HARD_MIN_P = 0.9
 HARD_WRONG_COPIES = 2  # the rows it gets wrong, seen twice in the epoch
 HARD_OTHER_KEEP = 0.25  # rows it is sure of, so what it gets right is not forgotten
-# The same rule, each on a generator output of its own (hard13d: hard13's output with more pairs).
+# The same rule, each on a generator output of its own (hard13d: seed 13 again, with more pairs).
 HARD_MIXES = ("hard", "hard10", "hard11", "hard12", "hard13", "hard13d", "hard14")
 # Stage 22 (from stage 21, 95.13 %): stages 20 and 21 answered Reduce speed to every short returning-in-fog
 # caption at 0, 0.1, 0.5 or 4 m/s under a 4 m/s limit (scripts/probe_return.py: 48 of 96 under the limit right,
@@ -191,8 +191,8 @@ ROOF_NEAR = TwinMix(keep={"climb": ROOF_NEAR_CLIMB_KEEP, "detour": 1.0}, default
                     rng="privswarm-sft25n", only_first=frozenset({"climb", "detour"}), flips=("roof_near",),
                     first={"climb": ("roof_near",), "detour": ("roof_near",)})
 # Stage 27 (from stage 26, the mean of stages 22, 24 and 25: test 95.50 %, dev 95.32 %): hard13d's rule on a new
-# output (seed 14), scored by that mean, so the rows it gets wrong (Climb more than Detour now) are the ones seen
-# twice. Stage 28, the mean of stages 26 and 27, is the shipped default.
+# output (seed 14), scored by that mean, so the rows the mean gets wrong are the ones seen twice. Stage 28, the
+# mean of stages 26 and 27, is the shipped default.
 TWIN_MIXES = {"twins": TWINS, "twins2": TWINS2, "twins3": TWINS3, "twins4": TWINS4, "twins5": TWINS5}
 
 
