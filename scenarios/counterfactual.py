@@ -117,10 +117,16 @@ def _link(rng: random.Random, d: dict) -> bool:
     return True
 
 
+def _building_ahead(d: dict) -> dict | None:
+    """The state's obstacle when it is a building (the roof flips' only source), else None."""
+    obs = d.get("obstacle")
+    return obs if obs is not None and obs["kind"] == ObstacleKind.BUILDING.value else None
+
+
 def _roof(rng: random.Random, d: dict) -> bool:
     """A building ahead: a roof a climb clears (height + CLIMB_MARGIN_M <= ceiling) becomes one it does not."""
-    obs = d.get("obstacle")
-    if obs is None or obs["kind"] != ObstacleKind.BUILDING.value:
+    obs = _building_ahead(d)
+    if obs is None:
         return False
     limit = d["ceiling_m"] - expert.CLIMB_MARGIN_M
     if obs["height_m"] <= limit:
@@ -144,8 +150,8 @@ def _roof_digits(rng: random.Random, d: dict) -> bool:
     It may leave the generator's MAX_ROOF_OVER_LIMIT_M on purpose (a 13 m roof under a 60 m ceiling becomes a
     130..139 m one): what the pair shows is the trailing digit, not the distance to the limit.
     """
-    obs = d.get("obstacle")
-    if obs is None or obs["kind"] != ObstacleKind.BUILDING.value or obs["height_m"] != int(obs["height_m"]):
+    obs = _building_ahead(d)
+    if obs is None or obs["height_m"] != int(obs["height_m"]):
         return False
     height, limit = int(obs["height_m"]), d["ceiling_m"] - expert.CLIMB_MARGIN_M
     if 10 * PREFIX_DIGIT <= height < 10 * (PREFIX_DIGIT + 1) and height <= limit:
@@ -166,8 +172,8 @@ def _roof_near(rng: random.Random, d: dict) -> bool:
     Why: the roof flip draws the other side over the generator's whole range, and stage 24's errors sat near the
     limit (Detour to 92..107 m roofs under a 120 m ceiling, a climb limit of 110 m).
     """
-    obs = d.get("obstacle")
-    if obs is None or obs["kind"] != ObstacleKind.BUILDING.value:
+    obs = _building_ahead(d)
+    if obs is None:
         return False
     limit = d["ceiling_m"] - expert.CLIMB_MARGIN_M
     if obs["height_m"] <= limit:
@@ -188,8 +194,8 @@ def _ceiling(rng: random.Random, d: dict) -> bool:
     The new ceiling keeps the generator's bounds (THRESHOLD_GAP from the climb, at most MAX_ROOF_OVER_LIMIT_M
     over it) and stays above the mission altitude, the waypoint and the UAV.
     """
-    obs = d.get("obstacle")
-    if obs is None or obs["kind"] != ObstacleKind.BUILDING.value:
+    obs = _building_ahead(d)
+    if obs is None:
         return False
     height, margin = obs["height_m"], expert.CLIMB_MARGIN_M
     climbs = height + margin <= d["ceiling_m"]

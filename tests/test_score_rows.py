@@ -23,6 +23,24 @@ def shipped():
     return load_model(DEFAULT_MODEL_DIR, "mpc")
 
 
+def _scored_source(root, seed: int, wrong_every: int = 0) -> tuple[list[dict], tuple]:
+    """Seed 0's splits and a 1500-row generator output under `root`, its train rows scored as right (every
+    `wrong_every`-th one wrong, if set); returns the train rows and the (seed0, source, score files) arguments."""
+    write_dataset(root / "seed0", n=200, seed=0, heldout=20)
+    write_dataset(root / f"seed{seed}", n=1500, seed=seed, heldout=0)
+    train = [json.loads(line) for line in (root / f"seed{seed}" / "train.jsonl").read_text().splitlines()]
+    scores = [{"id": r["id"], "exact": not (wrong_every and i % wrong_every == 0), "min_p": 0.999, "nll": 0.0}
+              for i, r in enumerate(train)]
+    (root / "s.jsonl").write_text("".join(json.dumps(s) + "\n" for s in scores))
+    return train, (root / "seed0", root / f"seed{seed}", [root / "s.jsonl"])
+
+
+@pytest.fixture(scope="module")
+def seed13(tmp_path_factory):
+    """Seed 13's scored rows, shared by the hard13 and hard13d tests (generated once)."""
+    return _scored_source(tmp_path_factory.mktemp("seed13"), 13)
+
+
 def test_teacher_forced_exactness_is_greedy_exact_match(shipped):
     model, tok = shipped
     rows = generate(n=SCORED_ROWS, seed=4242)
@@ -69,14 +87,9 @@ def test_the_hard_mix_keeps_wrong_rows_twice_near_misses_once_and_leaves_out_hel
 
 
 def test_the_hard11_mix_adds_slow_rows_paired_with_twins_at_the_limit_or_standing_still(tmp_path):
-    write_dataset(tmp_path / "seed0", n=200, seed=0, heldout=20)
-    write_dataset(tmp_path / "seed11", n=1500, seed=11, heldout=0)
-    train = [json.loads(line) for line in (tmp_path / "seed11" / "train.jsonl").read_text().splitlines()]
+    train, args = _scored_source(tmp_path, 11, wrong_every=10)
     sft_mix = load_script("sft_mix")
-    scores = [{"id": r["id"], "exact": i % 10 != 0, "min_p": 0.999, "nll": 0.0} for i, r in enumerate(train)]
-    (tmp_path / "s.jsonl").write_text("".join(json.dumps(s) + "\n" for s in scores))
-    rows = sft_mix.hard_with_speed_edges(tmp_path / "seed0", tmp_path / "seed11", [tmp_path / "s.jsonl"])
-    hard = sft_mix.hard(tmp_path / "seed0", tmp_path / "seed11", [tmp_path / "s.jsonl"])
+    rows, hard = sft_mix.hard_with_speed_edges(*args), sft_mix.hard(*args)
     twins = [r for r in rows if r["id"].startswith("t")]
     rest = [r for r in rows if not r["id"].startswith("t")]
     assert twins and len(rest) == len(hard) + len(twins)  # every twin comes with its source row
@@ -92,20 +105,15 @@ def test_the_hard11_mix_adds_slow_rows_paired_with_twins_at_the_limit_or_standin
     assert head != sorted(r["id"] for r in hard)  # shuffled together: the pairs are not just appended
 
 
-def test_the_hard13_mix_adds_roof_and_lost_link_pairs_across_their_thresholds(tmp_path):
-    write_dataset(tmp_path / "seed0", n=200, seed=0, heldout=20)
-    write_dataset(tmp_path / "seed13", n=1500, seed=13, heldout=0)
-    train = [json.loads(line) for line in (tmp_path / "seed13" / "train.jsonl").read_text().splitlines()]
-    sft_mix = load_script("sft_mix")
-    scores = [{"id": r["id"], "exact": True, "min_p": 0.999, "nll": 0.0} for r in train]
-    (tmp_path / "s.jsonl").write_text("".join(json.dumps(s) + "\n" for s in scores))
-    rows = sft_mix.hard_with_edges(tmp_path / "seed0", tmp_path / "seed13", [tmp_path / "s.jsonl"])
+def test_the_hard13_mix_adds_roof_and_lost_link_pairs_across_their_thresholds(seed13):
+    train, args = seed13
+    rows = load_script("sft_mix").hard_with_edges(*args)
     by_id = {r["id"]: r for r in train}
     rule_of = {i: expert.decide(MissionState.model_validate(r["state"])).rule for i, r in by_id.items()}
     twins = [r for r in rows if r["id"].startswith("t")]
     kept = {r["id"] for r in rows}
     assert all(t["id"][1:] in kept for t in twins)  # every twin comes with its source row
-    seen = {"detour": 0, "climb": 0, "lost_link": 0}
+    seen = set()
     for t in twins:
         source = MissionState.model_validate(by_id[t["id"][1:]]["state"])
         moved = MissionState.model_validate(t["state"])
@@ -116,23 +124,17 @@ def test_the_hard13_mix_adds_roof_and_lost_link_pairs_across_their_thresholds(tm
             assert moved.obstacle.height_m != source.obstacle.height_m or moved.ceiling_m != source.ceiling_m
         elif before == "lost_link":
             assert moved.link_pct > source.link_pct
-        if before in seen:
-            seen[before] += 1
+        seen.add(before)
     building_detours = [i for i, r in by_id.items() if rule_of[i] == "detour" and r["state"]["obstacle"]
                         and r["state"]["obstacle"]["kind"] == "building"]
     paired = {t["id"][1:] for t in twins}
     assert sum(i in paired for i in building_detours) >= 0.8 * len(building_detours)  # EDGES13 keeps them all
-    assert seen["climb"] > 0 and seen["lost_link"] > 0
+    assert {"climb", "lost_link"} <= seen
 
 
-def test_the_hard13d_mix_adds_digit_pairs_where_a_roof_has_them_and_near_pairs_elsewhere(tmp_path):
-    write_dataset(tmp_path / "seed0", n=200, seed=0, heldout=20)
-    write_dataset(tmp_path / "seed13", n=1500, seed=13, heldout=0)
-    train = [json.loads(line) for line in (tmp_path / "seed13" / "train.jsonl").read_text().splitlines()]
+def test_the_hard13d_mix_adds_digit_pairs_where_a_roof_has_them_and_near_pairs_elsewhere(seed13):
+    train, args = seed13
     sft_mix = load_script("sft_mix")
-    scores = [{"id": r["id"], "exact": True, "min_p": 0.999, "nll": 0.0} for r in train]
-    (tmp_path / "s.jsonl").write_text("".join(json.dumps(s) + "\n" for s in scores))
-    args = (tmp_path / "seed0", tmp_path / "seed13", [tmp_path / "s.jsonl"])
     rows, base = sft_mix.hard_with_roof_edges(*args), sft_mix.hard_with_edges(*args)
     by_id = {r["id"]: r for r in train}
     in_base = {(r["id"], r["caption"]) for r in base}
