@@ -12,10 +12,11 @@ Moved readings use the generator's own sampling rules and bounds (`scenarios.mis
 the caption grid up to their threshold, speeds and heights THRESHOLD_GAP clear of theirs.  A twin is
 kept only when it is a valid state and the expert's rule for it differs from the source's (for
 COMMAND_FLIPS, its command).  Two flips move the other number of a comparison: the ceiling a roof is
-compared with, and the visibility band whose limit names the Reduce speed command's speed.  Two leave the
+compared with, and the visibility band whose limit names the Reduce speed command's speed.  Three leave the
 generator's grid on purpose: speed_edge (a speed above its band's limit goes to the limit itself or to a near
-standstill, the two slow-side speeds the generator does not draw) and roof_digits (a 1x m roof becomes a 1x0..1x9 m
-one, or back, past the generator's tallest roof if need be).
+standstill, the two slow-side speeds the generator does not draw), roof_digits (a 1x m roof becomes a 1x0..1x9 m
+one, or back, past the generator's tallest roof if need be) and the percent digits flips (a 2x % visibility becomes
+2.x %, under MIN_FOG_VISIBILITY_PCT).
 """
 
 from __future__ import annotations
@@ -232,22 +233,51 @@ def _speed_band(rng: random.Random, d: dict) -> bool:
     return True
 
 
+# A percent reading of one whole digit and one of two whole digits starting with it ("4 %" and "40..49 %") differ
+# by one trailing digit token in the caption.  Stage 28 read such single-digit readings as the two-digit ones: of
+# its 127 test errors, Reduce speed to 3 or 4 m/s at 3..4 % visibility (band limit 2 m/s), no return at a 2..9 %
+# link, and no landing at a 2..6 % battery.  A digits twin inserts or drops the second whole digit and keeps the
+# decimal, so the pair differs only there.
+PERCENT_DIGIT_FIELDS = {"visibility_digits": "visibility_pct", "link_digits": "link_pct",
+                        "battery_digits": "battery_pct"}
+
+
+def _percent_digits(field: str) -> Callable[[random.Random, dict], bool]:
+    def flip(rng: random.Random, d: dict) -> bool:
+        value = d[field]
+        whole, tenths = int(value), round((value - int(value)) * 10)
+        if 1 <= whole <= 9:
+            whole = 10 * whole + rng.randrange(10)
+        elif 10 <= whole <= 99:
+            whole //= 10
+        else:
+            return False
+        d[field] = whole + tenths / 10 + 0.0
+        return True
+
+    flip.__doc__ = f"{field}: a one-digit reading gets a second whole digit (4 -> 40..49), or a two-digit one loses it."
+    return flip
+
+
 # The thresholded readings a twin may move, by name.
 FLIPS: dict[str, Callable[[random.Random, dict], bool]] = {
     "ground_speed": _ground_speed, "visibility": _visibility, "battery": _battery, "link": _link, "roof": _roof,
     "ceiling": _ceiling, "speed_band": _speed_band, "speed_edge": _speed_edge, "roof_digits": _roof_digits,
-    "roof_near": _roof_near,
+    "roof_near": _roof_near, **{name: _percent_digits(field) for name, field in PERCENT_DIGIT_FIELDS.items()},
 }
-# Flips kept when the expert's command changes under the same rule (a twin of any other flip must change the rule).
-COMMAND_FLIPS = frozenset({"speed_band"})
+# Flips kept when, and only when, the expert's command changes, under the same rule or not (a twin of any other flip
+# must change the rule).  A digits twin of a Reduce speed row may keep the rule and change only the speed (3 % ->
+# 30..34 %: 2 -> 3 m/s), and one that changes the rule but not the command (Land on the ground for a lost link ->
+# Land for a critical battery) shows nothing about the digits.
+COMMAND_FLIPS = frozenset({"speed_band", *PERCENT_DIGIT_FIELDS})
 
 
 def twin(state: MissionState, flip: str, rng: random.Random) -> MissionState | None:
     """`state` with the reading `flip` (a FLIPS key) moved across its threshold, or None.
 
     None when the reading has no threshold to cross in this state, the moved state is not valid, or the
-    expert still applies the same rule to it (the reading did not matter there; for COMMAND_FLIPS, the same
-    command).
+    expert still applies the same rule to it (the reading did not matter there; for COMMAND_FLIPS, when it
+    gives the same command).
     """
     d = state.model_dump(mode="json")
     if not FLIPS[flip](rng, d):
@@ -257,6 +287,6 @@ def twin(state: MissionState, flip: str, rng: random.Random) -> MissionState | N
     except ValueError:
         return None
     before, after = expert.decide(state), expert.decide(moved)
-    if after.rule == before.rule and not (flip in COMMAND_FLIPS and after.command != before.command):
-        return None
-    return moved
+    if flip in COMMAND_FLIPS:
+        return moved if after.command != before.command else None
+    return moved if after.rule != before.rule else None

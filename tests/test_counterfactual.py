@@ -8,7 +8,7 @@ import random
 import pytest
 
 from scenarios import expert
-from scenarios.counterfactual import COMMAND_FLIPS, FLIPS, STANDSTILL_MS, twin
+from scenarios.counterfactual import COMMAND_FLIPS, FLIPS, PERCENT_DIGIT_FIELDS, STANDSTILL_MS, twin
 from scenarios.dataset import write_dataset
 from scenarios.mission_state import (
     CEILINGS,
@@ -27,13 +27,15 @@ from uav_node.commands import render, to_json
 CHANGED_FIELDS = {"ground_speed": {"ground_speed_ms", "cruise_speed_ms"}, "visibility": {"visibility_pct"},
                   "battery": {"battery_pct"}, "link": {"link_pct"}, "roof": {"obstacle"}, "ceiling": {"ceiling_m"},
                   "speed_band": {"visibility_pct"}, "speed_edge": {"ground_speed_ms", "cruise_speed_ms"},
-                  "roof_digits": {"obstacle"}, "roof_near": {"obstacle"}}
+                  "roof_digits": {"obstacle"}, "roof_near": {"obstacle"}, "visibility_digits": {"visibility_pct"},
+                  "link_digits": {"link_pct"}, "battery_digits": {"battery_pct"}}
 # The reading each flip moves, to check it is moved both up and down across its threshold.
 READING = {"ground_speed": lambda s: s.ground_speed_ms, "visibility": lambda s: s.visibility_pct,
            "battery": lambda s: s.battery_pct, "link": lambda s: s.link_pct, "roof": lambda s: s.obstacle.height_m,
            "ceiling": lambda s: s.ceiling_m, "speed_band": lambda s: s.visibility_pct,
            "speed_edge": lambda s: s.ground_speed_ms, "roof_digits": lambda s: s.obstacle.height_m,
-           "roof_near": lambda s: s.obstacle.height_m}
+           "roof_near": lambda s: s.obstacle.height_m, "visibility_digits": lambda s: s.visibility_pct,
+           "link_digits": lambda s: s.link_pct, "battery_digits": lambda s: s.battery_pct}
 ONE_WAY_FLIPS = {"speed_edge": False}  # flips that move their reading one way only: up (True) or down (False)
 RARE_FLIPS = {"roof_digits": 1800}  # states to draw for flips with few sources (a 1x m or 1xx m roof), not 600
 
@@ -52,13 +54,13 @@ def _crossed(flip: str, a: MissionState, b: MissionState) -> bool:
     if flip in ("ground_speed", "speed_edge"):
         limit = expert.visibility_speed_limit(a.visibility_pct)
         return (a.ground_speed_ms > limit) != (b.ground_speed_ms > limit)
-    if flip in ("visibility", "speed_band"):
+    if flip in ("visibility", "speed_band", "visibility_digits"):
         bands = tuple(upper for upper, _ in expert.VISIBILITY_SPEED_LIMITS)
         return _band(a.visibility_pct, bands) != _band(b.visibility_pct, bands)
-    if flip == "battery":
+    if flip in ("battery", "battery_digits"):
         bands = (expert.CRITICAL_BATTERY_PCT, expert.LOW_BATTERY_PCT)
         return _band(a.battery_pct, bands) != _band(b.battery_pct, bands)
-    if flip == "link":
+    if flip in ("link", "link_digits"):
         return (a.link_pct < expert.LOST_LINK_PCT) != (b.link_pct < expert.LOST_LINK_PCT)
     climbable = [s.obstacle.height_m + expert.CLIMB_MARGIN_M <= s.ceiling_m for s in (a, b)]
     return climbable[0] != climbable[1]
@@ -101,6 +103,10 @@ def test_a_twin_moves_only_its_reading_across_the_threshold_and_changes_the_rule
         if flip == "roof_digits":  # one trailing digit more or fewer: 13 m <-> 130..139 m
             short, long = sorted((int(state.obstacle.height_m), int(moved.obstacle.height_m)))
             assert 10 <= short <= 19 and long // 10 == short
+        if flip in PERCENT_DIGIT_FIELDS:  # the second whole digit inserted or dropped, the tenths kept: 4.5 <-> 45.5
+            short, long = sorted((READING[flip](state), READING[flip](moved)))
+            assert 1 <= short < 10 <= long < 100 and int(long) // 10 == int(short)
+            assert round(short % 1, 1) == round(long % 1, 1)
         if flip == "roof_near":
             limit = moved.ceiling_m - expert.CLIMB_MARGIN_M
             assert THRESHOLD_GAP <= abs(moved.obstacle.height_m - limit) <= NEAR_THRESHOLD_BAND

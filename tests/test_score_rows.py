@@ -9,7 +9,7 @@ import pytest
 from command_model import DEFAULT_MODEL_DIR
 from command_model.generate import generate_commands, load_model
 from scenarios import expert
-from scenarios.counterfactual import STANDSTILL_MS
+from scenarios.counterfactual import PERCENT_DIGIT_FIELDS, STANDSTILL_MS
 from scenarios.dataset import generate, write_dataset
 from scenarios.mission_state import NEAR_THRESHOLD_BAND, MissionState
 from tests.scripts import load_script
@@ -156,3 +156,26 @@ def test_the_hard13d_mix_adds_digit_pairs_where_a_roof_has_them_and_near_pairs_e
         assert t["command"] == cl.render(expert.decide(moved).command)
     assert kinds["digits"] and kinds["near"]
     assert not kinds["digits"] & kinds["near"]  # a roof with a digit twin gets no near twin besides
+
+
+def test_the_hard15_mix_adds_pairs_that_differ_in_one_whole_digit_of_a_percent_reading(tmp_path):
+    train, args = _scored_source(tmp_path, 15)
+    sft_mix = load_script("sft_mix")
+    rows, base = sft_mix.hard_with_digit_edges(*args), sft_mix.hard_with_roof_edges(*args)
+    by_id = {r["id"]: r for r in train}
+    in_base = {(r["id"], r["caption"]) for r in base}
+    extra = [r for r in rows if (r["id"], r["caption"]) not in in_base]
+    twins = [r for r in extra if r["id"].startswith("t")]
+    assert len(rows) > len(base) and {r["id"] for r in extra} <= {t["id"] for t in twins} | {t["id"][1:] for t in twins}
+    moved_fields = set()
+    for t in twins:
+        source, moved = by_id[t["id"][1:]]["state"], t["state"]
+        changed = {k for k in source if source[k] != moved[k]}
+        assert len(changed) == 1 and changed <= set(PERCENT_DIGIT_FIELDS.values()), (t["id"], changed)
+        (field,) = changed
+        short, long = sorted((source[field], moved[field]))
+        assert 1 <= short < 10 <= long < 100 and int(long) // 10 == int(short)  # 4.5 % <-> 40.5..49.5 %
+        after = expert.decide(MissionState.model_validate(moved))
+        assert t["command"] == cl.render(after.command) != by_id[t["id"][1:]]["command"]
+        moved_fields.add(field)
+    assert moved_fields == set(PERCENT_DIGIT_FIELDS.values())
