@@ -58,7 +58,8 @@ writes them, so a stage can be rerun from the same generator output:
   hard14    (stage 25; hard14 is the same on seed 14, stage 27) adds building Climb and Detour rows beside their
             roof_digits twin (1x m <-> 1x0..1x9 m) where they have one and a roof_near twin otherwise
   hard15    hard14's rule on seed 15 plus DIGITS pairs: rows beside a percent digits twin (a visibility, link or
-            battery reading with its second whole digit inserted or dropped: 4 % <-> 40..49 %)
+  hard16    battery reading with its second whole digit inserted or dropped: 4 % <-> 40..49 %) (stage 29; hard16
+  hard17    and hard17 are the same on seeds 16 and 17, stages 31 and 33)
 
 Each mix is written as DIR/train.jsonl plus seed 0's val.jsonl (early stopping on the same rows every stage).
 
@@ -164,7 +165,7 @@ HARD_MIN_P = 0.9
 HARD_WRONG_COPIES = 2  # the rows it gets wrong, seen twice in the epoch
 HARD_OTHER_KEEP = 0.25  # rows it is sure of, so what it gets right is not forgotten
 # The same rule, each on a generator output of its own (hard13d: seed 13 again, with more pairs).
-HARD_MIXES = ("hard", "hard10", "hard11", "hard12", "hard13", "hard13d", "hard14", "hard15")
+HARD_MIXES = ("hard", "hard10", "hard11", "hard12", "hard13", "hard13d", "hard14", "hard15", "hard16", "hard17")
 # Stage 22 (from stage 21, 95.13 %): stages 20 and 21 answered Reduce speed to every short returning-in-fog
 # caption at 0, 0.1, 0.5 or 4 m/s under a 4 m/s limit (scripts/probe_return.py: 48 of 96 under the limit right,
 # stage 16 67), speeds the generator does not draw on the slow side. hard11 and hard12 pair "slow" rows with such twins.
@@ -195,11 +196,16 @@ ROOF_NEAR = TwinMix(keep={"climb": ROOF_NEAR_CLIMB_KEEP, "detour": 1.0}, default
 # Stage 27 (from stage 26, the mean of stages 22, 24 and 25: test 95.50 %, dev 95.32 %): hard13d's rule on a new
 # output (seed 14), scored by that mean, so the rows the mean gets wrong are the ones seen twice. Stage 28, the
 # mean of stages 26 and 27, is the shipped default.
-# Stage 29 (from stage 28, the mean of stages 26 and 27: test 95.77 %): many of its 127 test errors sit at a
-# one-digit percent reading it read as two-digit (scenarios.counterfactual.PERCENT_DIGIT_FIELDS): Reduce speed to 3
-# or 4 m/s at 3..4 % visibility, a task at a 2..9 % link, Return to home at a 2..3 % battery. hard15 adds to hard14's
+# Stage 29 (from stage 28, the mean of stages 26 and 27: test 95.77 %): 30 of its 127 test errors sit at a one-digit
+# percent reading (scenarios.counterfactual.PERCENT_DIGIT_FIELDS): 15 Reduce speed to 3 or 4 m/s at 3..4 %
+# visibility (2 m/s is right), 9 a task at a 1..9 % link, 6 no Land at a 2..6 % battery. hard15 adds to hard14's
 # rule (on seed 15) rows beside a percent digits twin: the rules decided by such a reading more often, the others at
 # DIGITS_OTHER_KEEP (their readings are mostly two-digit, so their twins are the one-digit side).
+# Stage 31 (from stage 30, the mean of stages 28 and 29: test 95.87 %, dev 95.40 %): hard15's rule on seed 16, scored
+# by stage 30. Stage 33 (from stage 32, the mean of stages 30 and 31: test 96.13 %, dev 95.75 %): the same on seed 17,
+# scored by stage 32; the shipped default (test 96.40 %, dev 95.90 %). The pairs move errors as well as fix them:
+# stage 29 alone fixed 38 of stage 28's test errors and made 38 new ones, 10 of them task rows answered with Return
+# to home, Reduce speed or Land.
 DIGITS_OTHER_KEEP = 0.04
 _DIGIT_FLIPS = ("visibility_digits", "link_digits", "battery_digits")  # counterfactual.PERCENT_DIGIT_FIELDS' keys
 DIGITS = TwinMix(keep={"slow": 0.5, "lost_link": 1.0, "critical_battery": 0.5, "stand_down": 1.0, "mission_end": 0.25,
@@ -446,6 +452,8 @@ def main() -> None:
     ap.add_argument("--seed13", type=Path, help="privswarm dataset generate --seed 13 --n 60000 --heldout 0 output")
     ap.add_argument("--seed14", type=Path, help="privswarm dataset generate --seed 14 --n 60000 --heldout 0 output")
     ap.add_argument("--seed15", type=Path, help="privswarm dataset generate --seed 15 --n 60000 --heldout 0 output")
+    ap.add_argument("--seed16", type=Path, help="privswarm dataset generate --seed 16 --n 60000 --heldout 0 output")
+    ap.add_argument("--seed17", type=Path, help="privswarm dataset generate --seed 17 --n 60000 --heldout 0 output")
     ap.add_argument("--scores", type=Path, nargs="+", help="score_rows.py output (the hard mixes)")
     ap.add_argument("--eval", type=Path, help="the previous default's eval-mpc.json (weighted, fresh, seed2)")
     ap.add_argument("--mix", choices=("weighted", "fresh", "seed2", "seed3", "lowvis", "rules", "speedband",
@@ -455,7 +463,8 @@ def main() -> None:
     sources = {"seed2": "seed2", "seed3": "seed3", "lowvis": "seed4", "rules": "seed5", "speedband": "seed6",
                "twins": "seed6", "twins2": "seed6", "twins3": "seed6", "twins4": "seed7", "twins5": "seed8",
                "hard": "seed9", "hard10": "seed10", "hard11": "seed11", "hard12": "seed12",
-               "hard13": "seed13", "hard13d": "seed13", "hard14": "seed14", "hard15": "seed15"}
+               "hard13": "seed13", "hard13d": "seed13", "hard14": "seed14", "hard15": "seed15",
+               "hard16": "seed16", "hard17": "seed17"}
     source = sources.get(a.mix, "seed1")
     if getattr(a, source) is None:
         ap.error(f"--mix {a.mix} needs --{source}")
@@ -465,8 +474,8 @@ def main() -> None:
         ap.error(f"--mix {a.mix} needs --scores")
     if a.mix == "hard13":
         rows = hard_with_edges(a.seed0, a.seed13, a.scores)
-    elif a.mix == "hard15":
-        rows = hard_with_digit_edges(a.seed0, a.seed15, a.scores)
+    elif a.mix in ("hard15", "hard16", "hard17"):
+        rows = hard_with_digit_edges(a.seed0, getattr(a, source), a.scores)
     elif a.mix in ("hard13d", "hard14"):
         rows = hard_with_roof_edges(a.seed0, getattr(a, source), a.scores)
     elif a.mix in ("hard11", "hard12"):
