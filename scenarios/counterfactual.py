@@ -234,10 +234,10 @@ def _speed_band(rng: random.Random, d: dict) -> bool:
 
 
 # A percent reading of one whole digit and one of two whole digits starting with it ("4 %" and "40..49 %") differ
-# by one trailing digit token in the caption.  Stage 28 read such single-digit readings as the two-digit ones: of
-# its 127 test errors, Reduce speed to 3 or 4 m/s at 3..4 % visibility (band limit 2 m/s), no return at a 2..9 %
-# link, and no landing at a 2..6 % battery.  A digits twin inserts or drops the second whole digit and keeps the
-# decimal, so the pair differs only there.
+# by one trailing digit token in the caption.  30 of stage 28's 127 test errors sit at such a one-digit reading, as if
+# it had read a two-digit one: 15 Reduce speed to 3 or 4 m/s at 3..4 % visibility (band limit 2 m/s), 9 no return at
+# a 1..9 % link, 6 no landing at a 2..6 % battery.  A digits twin inserts or drops the second whole digit and keeps
+# the tenths, so the pair differs only there.
 PERCENT_DIGIT_FIELDS = {"visibility_digits": "visibility_pct", "link_digits": "link_pct",
                         "battery_digits": "battery_pct"}
 
