@@ -80,6 +80,8 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
+from scenarios.counterfactual import PERCENT_DIGIT_FIELDS
+
 STAGE3_ROWS = 36_000  # rows of the pool the previous stage (sft3) trained on, in pool order
 WEIGHT_FLOOR = 0.35  # keep probability of a kind the previous model never got wrong
 WEIGHT_GAIN = 5.0  # per unit of error rate: kinds at <= 87 % exact match are always kept
@@ -207,10 +209,9 @@ ROOF_NEAR = TwinMix(keep={"climb": ROOF_NEAR_CLIMB_KEEP, "detour": 1.0}, default
 # stage 29 alone fixed 38 of stage 28's test errors and made 38 new ones, 10 of them task rows answered with Return
 # to home, Reduce speed or Land.
 DIGITS_OTHER_KEEP = 0.04
-_DIGIT_FLIPS = ("visibility_digits", "link_digits", "battery_digits")  # counterfactual.PERCENT_DIGIT_FIELDS' keys
 DIGITS = TwinMix(keep={"slow": 0.5, "lost_link": 1.0, "critical_battery": 0.5, "stand_down": 1.0, "mission_end": 0.25,
                        "low_battery": 0.25}, default_keep=DIGITS_OTHER_KEEP, other_keep=0.0, rng="privswarm-sft29",
-                 flips=_DIGIT_FLIPS,
+                 flips=tuple(PERCENT_DIGIT_FIELDS),
                  first={"slow": ("visibility_digits",), "lost_link": ("link_digits",),
                         "critical_battery": ("battery_digits",), "low_battery": ("battery_digits",)})
 TWIN_MIXES = {"twins": TWINS, "twins2": TWINS2, "twins3": TWINS3, "twins4": TWINS4, "twins5": TWINS5}
@@ -434,6 +435,12 @@ def hard_with_digit_edges(seed0: Path, source: Path, score_files: list[Path]) ->
     return rows
 
 
+# The hard mixes that add pairs to the mined rows, by the function that writes them (the others are hard() alone).
+HARD_WITH_PAIRS = {"hard11": hard_with_speed_edges, "hard12": hard_with_speed_edges, "hard13": hard_with_edges,
+                   "hard13d": hard_with_roof_edges, "hard14": hard_with_roof_edges,
+                   **dict.fromkeys(("hard15", "hard16", "hard17"), hard_with_digit_edges)}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seed0", type=Path, required=True, help="privswarm dataset generate --seed 0 output")
@@ -472,16 +479,8 @@ def main() -> None:
         ap.error(f"--mix {a.mix} needs --eval")
     if a.mix in HARD_MIXES and not a.scores:
         ap.error(f"--mix {a.mix} needs --scores")
-    if a.mix == "hard13":
-        rows = hard_with_edges(a.seed0, a.seed13, a.scores)
-    elif a.mix in ("hard15", "hard16", "hard17"):
-        rows = hard_with_digit_edges(a.seed0, getattr(a, source), a.scores)
-    elif a.mix in ("hard13d", "hard14"):
-        rows = hard_with_roof_edges(a.seed0, getattr(a, source), a.scores)
-    elif a.mix in ("hard11", "hard12"):
-        rows = hard_with_speed_edges(a.seed0, getattr(a, source), a.scores)
-    elif a.mix in HARD_MIXES:
-        rows = hard(a.seed0, getattr(a, source), a.scores)
+    if a.mix in HARD_MIXES:
+        rows = HARD_WITH_PAIRS.get(a.mix, hard)(a.seed0, getattr(a, source), a.scores)
     elif a.mix == "seed3":
         rows = seed3_natural(a.seed0, a.seed3)
     elif a.mix == "lowvis":
