@@ -208,9 +208,9 @@ ROOF_NEAR = TwinMix(keep={"climb": ROOF_NEAR_CLIMB_KEEP, "detour": 1.0}, default
 # DIGITS_OTHER_KEEP (their readings are mostly two-digit, so their twins are the one-digit side).
 # Stage 31 (from stage 30, the mean of stages 28 and 29: test 95.87 %, dev 95.40 %): hard15's rule on seed 16, scored
 # by stage 30. Stage 33 (from stage 32, the mean of stages 30 and 31: test 96.13 %, dev 95.75 %): the same on seed 17,
-# scored by stage 32; the shipped default (test 96.40 %, dev 95.90 %). The pairs move errors as well as fix them:
-# stage 29 alone fixed 38 of stage 28's test errors and made 38 new ones, 10 of them task rows answered with Return
-# to home, Reduce speed or Land.
+# scored by stage 32; the shipped default until stage 36 (test 96.40 %, dev 95.90 %). The pairs move errors as well
+# as fix them: stage 29 alone fixed 38 of stage 28's test errors and made 38 new ones, 10 of them task rows answered
+# with Return to home, Reduce speed or Land.
 DIGITS_OTHER_KEEP = 0.04
 DIGITS = TwinMix(keep={"slow": 0.5, "lost_link": 1.0, "critical_battery": 0.5, "stand_down": 1.0, "mission_end": 0.25,
                        "low_battery": 0.25}, default_keep=DIGITS_OTHER_KEEP, other_keep=0.0, rng="privswarm-sft29",
@@ -221,7 +221,9 @@ DIGITS = TwinMix(keep={"slow": 0.5, "lost_link": 1.0, "critical_battery": 0.5, "
 # same mix plus 1,149 task and Detour rows (6 %) beside their link twin under LOST_LINK_PCT (Return to home), since 16
 # of stage 33's 19 Lost link test errors name the caption's task or a Detour. Both runs lifted Lost link 70.8 ->
 # 78.5 %, but with the task pairs Critical battery fell 96.7 -> 92.6 % and test exact match was 96.10 % (dev 95.77 %)
-# against hard18's 96.50 % (dev 96.00 %). Stage 35 is the mean of stages 33 and 34.
+# against hard18's 96.50 % (dev 96.00 %). Stage 35 is the mean of stages 33 and 34. Stage 36 (from stage 35: test
+# 96.47 %, dev 95.98 %) is hard19, the same on seed 19 scored by stage 35; the shipped default (test 96.77 %,
+# dev 96.30 %).
 TWIN_MIXES = {"twins": TWINS, "twins2": TWINS2, "twins3": TWINS3, "twins4": TWINS4, "twins5": TWINS5}
 
 
