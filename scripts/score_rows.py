@@ -6,7 +6,8 @@ right command exactly when the right token is the first choice at every step (th
 conditions on is then the right one too), so `exact` here is what `privswarm eval` would
 count, without generating; `min_p` is how close the row is to being got wrong.
 
-Writes one JSON line per row: {"id", "exact", "min_p", "nll"}.
+Writes one JSON line per row: {"id", "exact", "min_p", "nll"}. A row too long for the model's positions
+is left out and counted (training drops such rows too, and the hard mix draws only from scored rows).
 
     python scripts/score_rows.py MODEL_DIR ROWS.jsonl OUT.jsonl [--limit N] [--threads 2]
 """
@@ -15,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -30,14 +32,14 @@ BATCH_SIZE = 64  # rows of one token length per forward; the generator's batch s
 
 @torch.inference_mode()
 def score(model, tokenizer, rows: list[dict]) -> list[dict]:
-    """Per-row exactness, least right-token probability and summed NLL of the command."""
-    examples, dropped = data.encode_examples(tokenizer, rows, model.config.n_positions)
-    if dropped:
-        raise ValueError(f"{dropped} rows do not fit the model's {model.config.n_positions} positions")
+    """Per-row exactness, least right-token probability and summed NLL of the command, in row order, for the
+    rows that fit the model's positions (the others are left out: the caller counts them)."""
+    examples, _ = data.encode_examples(tokenizer, rows, sys.maxsize)  # keep all, to know which row is which
     by_len: dict[int, list[int]] = defaultdict(list)
     for i, e in enumerate(examples):
-        by_len[len(e.ids)].append(i)
-    out: list[dict] = [{} for _ in rows]
+        if len(e.ids) <= model.config.n_positions:
+            by_len[len(e.ids)].append(i)
+    out: dict[int, dict] = {}
     for members in by_len.values():
         for start in range(0, len(members), BATCH_SIZE):
             idx = members[start:start + BATCH_SIZE]
@@ -50,7 +52,7 @@ def score(model, tokenizer, rows: list[dict]) -> list[dict]:
                 lp = pred.gather(1, target[:, None])[:, 0]
                 out[i] = {"id": rows[i]["id"], "exact": bool((pred.argmax(-1) == target).all()),
                           "min_p": round(float(lp.min().exp()), 5), "nll": round(float(-lp.sum()), 5)}
-    return out
+    return [out[i] for i in sorted(out)]
 
 
 def main() -> None:
@@ -72,8 +74,10 @@ def main() -> None:
     with open(a.out, "w", encoding="utf-8") as f:
         for s in scored:
             f.write(json.dumps(s) + "\n")
-    exact = sum(s["exact"] for s in scored) / len(scored)
-    print(f"{len(scored)} rows in {took:.1f} s; exact (teacher-forced argmax) {exact:.2%} -> {a.out}")
+    exact = sum(s["exact"] for s in scored) / max(len(scored), 1)
+    skipped = len(rows) - len(scored)
+    print(f"{len(scored)} rows in {took:.1f} s; exact (teacher-forced argmax) {exact:.2%}; {skipped} rows longer "
+          f"than the model's {model.config.n_positions} positions left out -> {a.out}")
 
 
 if __name__ == "__main__":

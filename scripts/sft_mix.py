@@ -60,17 +60,21 @@ writes them, so a stage can be rerun from the same generator output:
   hard15    hard14's rule on seed 15 plus DIGITS pairs: rows beside a percent digits twin (a visibility, link or
   hard16    battery reading with its second whole digit inserted or dropped: 4 % <-> 40..49 %) (stage 29; hard16
   hard17    and hard17 are the same on seeds 16 and 17, stages 31 and 33)
-  hard18    hard15's rule on seeds 18 and 19 (stages 34 and 36)
-  hard19
+  hard18    hard15's rule on seeds 18 and 19 (stages 34 and 36). Later rounds take no new name:
+  hard19    `--mix hard15 --source DIR` writes hard15's rule on any generator output (HARD_ROUNDS)
 
 Each mix is written as DIR/train.jsonl plus seed 0's val.jsonl (early stopping on the same rows every stage).
 
   python scripts/sft_mix.py --seed0 data/dataset --seed1 data/seed1 \
       --eval command_model/default/stage3-eval-mpc.json --mix weighted --out data/sft5
 
-`--eval` is the stage-3 model's report for the weighted and fresh mixes, kept beside the shipped model as
-stage3-eval-mpc.json; for seed2 (`--seed2 data/seed2`, which is `privswarm dataset generate --seed 2
---n 60000 --heldout 0`) it is the stage-5 model's report, kept as previous-eval-mpc.json.
+  python scripts/sft_mix.py --seed0 data/dataset --source data/seed20 --mix hard15 \
+      --scores score20a.jsonl score20b.jsonl --out data/sft37
+
+`--source` stands in for the mix's own `--seedN`. `--eval` is the stage-3 model's report for the weighted and
+fresh mixes, kept beside the shipped model as stage3-eval-mpc.json; for seed2 (`--seed2 data/seed2`, which is
+`privswarm dataset generate --seed 2 --n 60000 --heldout 0`) it is the stage-5 model's report, kept as
+previous-eval-mpc.json.
 """
 
 from __future__ import annotations
@@ -168,9 +172,6 @@ TWINS5 = TwinMix(keep={**TWINS4.keep, **{rule: 0.12 for rule in _TASK_RULES}}, d
 HARD_MIN_P = 0.9
 HARD_WRONG_COPIES = 2  # the rows it gets wrong, seen twice in the epoch
 HARD_OTHER_KEEP = 0.25  # rows it is sure of, so what it gets right is not forgotten
-# The same rule, each on a generator output of its own (hard13d: seed 13 again, with more pairs).
-HARD_MIXES = ("hard", "hard10", "hard11", "hard12", "hard13", "hard13d", "hard14", "hard15", "hard16", "hard17",
-              "hard18", "hard19")
 # Stage 22 (from stage 21, 95.13 %): stages 20 and 21 answered Reduce speed to every short returning-in-fog
 # caption at 0, 0.1, 0.5 or 4 m/s under a 4 m/s limit (scripts/probe_return.py: 48 of 96 under the limit right,
 # stage 16 67), speeds the generator does not draw on the slow side. hard11 and hard12 pair "slow" rows with such twins.
@@ -445,73 +446,64 @@ def hard_with_digit_edges(seed0: Path, source: Path, score_files: list[Path]) ->
     return rows
 
 
-# The hard mixes that add pairs to the mined rows, by the function that writes them (the others are hard() alone).
-HARD_WITH_PAIRS = {"hard11": hard_with_speed_edges, "hard12": hard_with_speed_edges, "hard13": hard_with_edges,
-                   "hard13d": hard_with_roof_edges, "hard14": hard_with_roof_edges,
-                   **dict.fromkeys(("hard15", "hard16", "hard17", "hard18", "hard19"), hard_with_digit_edges)}
+# The hard mixes' rules, by the name of the mix that introduced each and the function that writes it.
+HARD_RULES = {"hard": hard, "hard11": hard_with_speed_edges, "hard13": hard_with_edges,
+              "hard13d": hard_with_roof_edges, "hard15": hard_with_digit_edges}
+# Every hard mix a stage trained on: its rule and the seed of the generator output it was written from (`--seedN`).
+# A new round needs no name here: `--mix hard15 --source DIR` is hard15's rule on any output (stage 37: seed 20).
+HARD_ROUNDS = {"hard": ("hard", 9), "hard10": ("hard", 10), "hard11": ("hard11", 11), "hard12": ("hard11", 12),
+               "hard13": ("hard13", 13), "hard13d": ("hard13d", 13), "hard14": ("hard13d", 14),
+               **{f"hard{n}": ("hard15", n) for n in range(15, 20)}}
+HARD_MIXES = tuple(HARD_ROUNDS)
+# The other mixes' generator outputs, by seed (seed1 for weighted and fresh).
+OTHER_SOURCES = {"seed2": 2, "seed3": 3, "lowvis": 4, "rules": 5, "speedband": 6, "twins": 6, "twins2": 6,
+                 "twins3": 6, "twins4": 7, "twins5": 8}
+# `privswarm dataset generate --seed N` arguments of each seed's output.
+SEED_OUTPUTS = {1: "--n 120000", 2: "--n 60000 --heldout 0", **dict.fromkeys(range(3, 10), "--n 120000 --heldout 0"),
+                **dict.fromkeys(range(10, 20), "--n 60000 --heldout 0")}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seed0", type=Path, required=True, help="privswarm dataset generate --seed 0 output")
-    ap.add_argument("--seed1", type=Path, help="privswarm dataset generate --seed 1 --n 120000 output")
-    ap.add_argument("--seed2", type=Path, help="privswarm dataset generate --seed 2 --n 60000 --heldout 0 output")
-    ap.add_argument("--seed3", type=Path, help="privswarm dataset generate --seed 3 --n 120000 --heldout 0 output")
-    ap.add_argument("--seed4", type=Path, help="privswarm dataset generate --seed 4 --n 120000 --heldout 0 output")
-    ap.add_argument("--seed5", type=Path, help="privswarm dataset generate --seed 5 --n 120000 --heldout 0 output")
-    ap.add_argument("--seed6", type=Path, help="privswarm dataset generate --seed 6 --n 120000 --heldout 0 output")
-    ap.add_argument("--seed7", type=Path, help="privswarm dataset generate --seed 7 --n 120000 --heldout 0 output")
-    ap.add_argument("--seed8", type=Path, help="privswarm dataset generate --seed 8 --n 120000 --heldout 0 output")
-    ap.add_argument("--seed9", type=Path, help="privswarm dataset generate --seed 9 --n 120000 --heldout 0 output")
-    ap.add_argument("--seed10", type=Path, help="privswarm dataset generate --seed 10 --n 60000 --heldout 0 output")
-    ap.add_argument("--seed11", type=Path, help="privswarm dataset generate --seed 11 --n 60000 --heldout 0 output")
-    ap.add_argument("--seed12", type=Path, help="privswarm dataset generate --seed 12 --n 60000 --heldout 0 output")
-    ap.add_argument("--seed13", type=Path, help="privswarm dataset generate --seed 13 --n 60000 --heldout 0 output")
-    ap.add_argument("--seed14", type=Path, help="privswarm dataset generate --seed 14 --n 60000 --heldout 0 output")
-    ap.add_argument("--seed15", type=Path, help="privswarm dataset generate --seed 15 --n 60000 --heldout 0 output")
-    ap.add_argument("--seed16", type=Path, help="privswarm dataset generate --seed 16 --n 60000 --heldout 0 output")
-    ap.add_argument("--seed17", type=Path, help="privswarm dataset generate --seed 17 --n 60000 --heldout 0 output")
-    ap.add_argument("--seed18", type=Path, help="privswarm dataset generate --seed 18 --n 60000 --heldout 0 output")
-    ap.add_argument("--seed19", type=Path, help="privswarm dataset generate --seed 19 --n 60000 --heldout 0 output")
+    for n, args in SEED_OUTPUTS.items():
+        ap.add_argument(f"--seed{n}", type=Path, help=f"privswarm dataset generate --seed {n} {args} output")
+    ap.add_argument("--source", type=Path, help="the mix's generator output, in place of its --seedN (any seed)")
     ap.add_argument("--scores", type=Path, nargs="+", help="score_rows.py output (the hard mixes)")
     ap.add_argument("--eval", type=Path, help="the previous default's eval-mpc.json (weighted, fresh, seed2)")
     ap.add_argument("--mix", choices=("weighted", "fresh", "seed2", "seed3", "lowvis", "rules", "speedband",
                                       *HARD_MIXES, *TWIN_MIXES), required=True)
     ap.add_argument("--out", type=Path, required=True)
     a = ap.parse_args()
-    sources = {"seed2": "seed2", "seed3": "seed3", "lowvis": "seed4", "rules": "seed5", "speedband": "seed6",
-               "twins": "seed6", "twins2": "seed6", "twins3": "seed6", "twins4": "seed7", "twins5": "seed8",
-               "hard": "seed9", "hard10": "seed10", "hard11": "seed11", "hard12": "seed12",
-               "hard13": "seed13", "hard13d": "seed13", "hard14": "seed14", "hard15": "seed15",
-               "hard16": "seed16", "hard17": "seed17", "hard18": "seed18", "hard19": "seed19"}
-    source = sources.get(a.mix, "seed1")
-    if getattr(a, source) is None:
-        ap.error(f"--mix {a.mix} needs --{source}")
+    seed = HARD_ROUNDS[a.mix][1] if a.mix in HARD_ROUNDS else OTHER_SOURCES.get(a.mix, 1)
+    source = a.source or getattr(a, f"seed{seed}")
+    if source is None:
+        ap.error(f"--mix {a.mix} needs --seed{seed} or --source")
     if a.eval is None and a.mix not in ("seed3", "lowvis", "rules", "speedband", *HARD_MIXES, *TWIN_MIXES):
         ap.error(f"--mix {a.mix} needs --eval")
     if a.mix in HARD_MIXES and not a.scores:
         ap.error(f"--mix {a.mix} needs --scores")
     if a.mix in HARD_MIXES:
-        rows = HARD_WITH_PAIRS.get(a.mix, hard)(a.seed0, getattr(a, source), a.scores)
+        rows = HARD_RULES[HARD_ROUNDS[a.mix][0]](a.seed0, source, a.scores)
     elif a.mix == "seed3":
-        rows = seed3_natural(a.seed0, a.seed3)
+        rows = seed3_natural(a.seed0, source)
     elif a.mix == "lowvis":
-        rows = seed4_low_visibility(a.seed0, a.seed4)
+        rows = seed4_low_visibility(a.seed0, source)
     elif a.mix in ("twins4", "twins5"):
-        rows = twins(a.seed0, [getattr(a, source)], TWIN_MIXES[a.mix])
-    elif a.mix in ("speedband", "twins", "twins2", "twins3"):
+        rows = twins(a.seed0, [source], TWIN_MIXES[a.mix])
+    elif a.mix in ("speedband", "twins", "twins2", "twins3"):  # seed 5's rows beside the source's (seed 6)
         if a.seed5 is None:
             ap.error(f"--mix {a.mix} needs --seed5 too")
         if a.mix == "speedband":
-            rows = speed_band(a.seed0, a.seed5, a.seed6)
+            rows = speed_band(a.seed0, a.seed5, source)
         else:
-            rows = twins(a.seed0, [a.seed5, a.seed6], TWIN_MIXES[a.mix])
+            rows = twins(a.seed0, [a.seed5, source], TWIN_MIXES[a.mix])
     elif a.mix == "rules":
-        rows = seed5_rules(a.seed0, a.seed5)
+        rows = seed5_rules(a.seed0, source)
     elif a.mix == "seed2":
-        rows = seed2_weighted(a.seed0, a.seed2, a.eval)
+        rows = seed2_weighted(a.seed0, source, a.eval)
     else:
-        rows = (weighted if a.mix == "weighted" else fresh)(a.seed0, a.seed1, a.eval)
+        rows = (weighted if a.mix == "weighted" else fresh)(a.seed0, source, a.eval)
     a.out.mkdir(parents=True, exist_ok=True)
     with open(a.out / "train.jsonl", "w", encoding="utf-8") as f:
         for r in rows:

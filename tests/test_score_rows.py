@@ -179,3 +179,34 @@ def test_the_hard15_mix_adds_pairs_that_differ_in_one_whole_digit_of_a_percent_r
         assert t["command"] == cl.render(after.command) != by_id[t["id"][1:]]["command"]
         moved_fields.add(field)
     assert moved_fields == set(PERCENT_DIGIT_FIELDS.values())
+
+
+def test_rows_too_long_for_the_model_are_left_out_and_the_others_scored_as_alone(shipped):
+    model, tok = shipped
+    rows = generate(n=6, seed=4343)
+    long = {**rows[2], "id": "too-long", "caption": rows[2]["caption"] * 20}
+    score = load_script("score_rows").score
+    scored = score(model, tok, rows[:3] + [long] + rows[3:])
+    assert [s["id"] for s in scored] == [r["id"] for r in rows]  # in row order, without the long one
+    assert scored == score(model, tok, rows)
+
+
+def _mix_cli(monkeypatch, *argv) -> list[dict]:
+    sft_mix = load_script("sft_mix")
+    monkeypatch.setattr("sys.argv", ["sft_mix.py", *map(str, argv)])
+    sft_mix.main()
+    out = argv[argv.index("--out") + 1]
+    return [json.loads(line) for line in (out / "train.jsonl").read_text().splitlines()]
+
+
+def test_a_hard_mix_by_name_or_by_rule_and_source_writes_its_rule_on_that_output(seed13, tmp_path, monkeypatch):
+    _, (seed0, source, scores) = seed13
+    sft_mix = load_script("sft_mix")
+    by_rule = _mix_cli(monkeypatch, "--seed0", seed0, "--source", source, "--mix", "hard15", "--scores", *scores,
+                       "--out", tmp_path / "a")
+    assert by_rule == sft_mix.hard_with_digit_edges(seed0, source, scores)
+    by_name = _mix_cli(monkeypatch, "--seed0", seed0, "--seed14", source, "--mix", "hard14", "--scores", *scores,
+                       "--out", tmp_path / "b")
+    assert by_name == sft_mix.hard_with_roof_edges(seed0, source, scores) != by_rule
+    with pytest.raises(SystemExit):  # hard19 without its --seed19 or a --source
+        _mix_cli(monkeypatch, "--seed0", seed0, "--mix", "hard19", "--scores", *scores, "--out", tmp_path / "c")
