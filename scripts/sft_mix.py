@@ -223,8 +223,10 @@ DIGITS = TwinMix(keep={"slow": 0.5, "lost_link": 1.0, "critical_battery": 0.5, "
 # of stage 33's 19 Lost link test errors name the caption's task or a Detour. Both runs lifted Lost link 70.8 ->
 # 78.5 %, but with the task pairs Critical battery fell 96.7 -> 92.6 % and test exact match was 96.10 % (dev 95.77 %)
 # against hard18's 96.50 % (dev 96.00 %). Stage 35 is the mean of stages 33 and 34. Stage 36 (from stage 35: test
-# 96.47 %, dev 95.98 %) is hard19, the same on seed 19 scored by stage 35; the shipped default (test 96.77 %,
-# dev 96.30 %).
+# 96.47 %, dev 95.98 %) is hard19, the same on seed 19 scored by stage 35; the shipped default until stage 38 (test
+# 96.77 %, dev 96.30 %). Stages 37 and 38 are hard15's rule (`--mix hard15 --source`) on seeds 20 and 21, each from the
+# stage before and scored by it: stage 37 test 97.00 %, dev 96.45 %; stage 38, the shipped default, test 97.53 %, dev
+# 97.08 %.
 TWIN_MIXES = {"twins": TWINS, "twins2": TWINS2, "twins3": TWINS3, "twins4": TWINS4, "twins5": TWINS5}
 
 

@@ -16,14 +16,14 @@ from uav_node import commands as cl
 MAX_SHIPPED_MB = 20.0  # the issue's bound on what the repository carries
 FRESH_SEED = 987  # not the dataset's seed 0: captions the model has not been trained on
 FRESH_SAMPLES = 120
-# A regression guard, not the target: the shipped model (stage 36) measures its model card's exact match on the
-# 3000-caption test split (dataset generator v3) and 99.2 % (119) on these 120 fresh captions (stage 33: 118, stages
-# 22 and 28: 116, stages 16 and 20: 115).
+# A regression guard, not the target: the shipped model (stage 38) measures its model card's exact match on the
+# 3000-caption test split (dataset generator v3) and 100 % (120) on these 120 fresh captions (stage 36: 119, stage 33:
+# 118, stages 22 and 28: 116, stages 16 and 20: 115).
 # An untrained or swapped model scores about 0 %, so this still fails on a broken model or tokenizer.
 MIN_EXACT_MATCH = 0.75
 # The secure demo's formation-change caption with the local time right before the battery: the stage-5 model
-# answered Land for 6 of these 15 (it read the hour as the battery level); stages 7 to 10, 13, 16, 20, 22, 28 and 36
-# (the default) answer all 15 right, stage 33 14: Land at 16:37 with 50 % battery.
+# answered Land for 6 of these 15 (it read the hour as the battery level); stages 7 to 10, 13, 16, 20, 22, 28, 36 and
+# 38 (the default) answer all 15 right, stage 33 14: Land at 16:37 with 50 % battery.
 TIME_BEFORE_BATTERY = [
     f"formation change ordered, NFZ-1 active but off the route, local time {hour}:37, {battery}% battery, "
     "target formation wedge with 6 m spacing, heading 0.0\u00b0."
@@ -34,9 +34,10 @@ MIN_TIME_BEFORE_BATTERY_RIGHT = 13  # of 15: a margin for a retrained model, wel
 # and 21 (hard-example mining on the generator's rows) fell back to 48, wrong at 0, 0.1, 0.5 and 4 m/s. Stage 22
 # (mining plus twins slowed to the band's limit or a near standstill) got 72. Stage 28 (the same mining with roof and
 # link pairs as well) got 84, wrong only at 4 m/s (the limit itself). Stage 33 (with percent digits pairs as well)
-# got 80: wrong at 4 m/s and Land to the four "ground speed 1.0 m/s; 55% battery" probes. Stage 36 (the default,
-# two more rounds of that mix) gets 83, and 48 of 48 above: wrong at 4 m/s and Land to one of those four. This
-# bound leaves 7 probes of slack, and fails on a return to stage 22's 72.
+# got 80: wrong at 4 m/s and Land to the four "ground speed 1.0 m/s; 55% battery" probes. Stage 36 (two more rounds
+# of that mix) got 83: wrong at 4 m/s and Land to one of those four. Stage 38 (the default, two rounds more) gets 88,
+# and 48 of 48 above: wrong only at 4 m/s, 8 of the 12 there. This bound leaves 12 probes of slack below stage 38,
+# and fails on a return to stage 22's 72.
 MIN_RETURN_UNDER_LIMIT_RIGHT = 76  # of 96
 MIN_SLOW_ABOVE_LIMIT_RIGHT = 44  # of 48: right on one side must not come from always saying Return to home
 
