@@ -226,7 +226,9 @@ DIGITS = TwinMix(keep={"slow": 0.5, "lost_link": 1.0, "critical_battery": 0.5, "
 # 96.47 %, dev 95.98 %) is hard19, the same on seed 19 scored by stage 35; the shipped default until stage 38 (test
 # 96.77 %, dev 96.30 %). Stages 37 and 38 are hard15's rule (`--mix hard15 --source`) on seeds 20 and 21, each from the
 # stage before and scored by it: stage 37 test 97.00 %, dev 96.45 %; stage 38, the shipped default, test 97.53 %, dev
-# 97.08 %.
+# 97.08 %. Tried and not kept: stage 39, the same on seed 22 from stage 38 (val 97.40 %, test 97.23 %, dev 97.22 %),
+# and the mean of stages 38 and 39 (97.60 %, 97.43 %, 97.10 %). Over val, test and dev together (11,000 rows) the
+# three are within 0.04 points of each other (stage 38 97.24 %), so one more round of this mix no longer gains.
 TWIN_MIXES = {"twins": TWINS, "twins2": TWINS2, "twins3": TWINS3, "twins4": TWINS4, "twins5": TWINS5}
 
 
