@@ -458,7 +458,6 @@ HARD_RULES = {"hard": hard, "hard11": hard_with_speed_edges, "hard13": hard_with
 HARD_ROUNDS = {"hard": ("hard", 9), "hard10": ("hard", 10), "hard11": ("hard11", 11), "hard12": ("hard11", 12),
                "hard13": ("hard13", 13), "hard13d": ("hard13d", 13), "hard14": ("hard13d", 14),
                **{f"hard{n}": ("hard15", n) for n in range(15, 20)}}
-HARD_MIXES = tuple(HARD_ROUNDS)
 # The other mixes' generator outputs, by seed (seed1 for weighted and fresh).
 OTHER_SOURCES = {"seed2": 2, "seed3": 3, "lowvis": 4, "rules": 5, "speedband": 6, "twins": 6, "twins2": 6,
                  "twins3": 6, "twins4": 7, "twins5": 8}
@@ -476,18 +475,18 @@ def main() -> None:
     ap.add_argument("--scores", type=Path, nargs="+", help="score_rows.py output (the hard mixes)")
     ap.add_argument("--eval", type=Path, help="the previous default's eval-mpc.json (weighted, fresh, seed2)")
     ap.add_argument("--mix", choices=("weighted", "fresh", "seed2", "seed3", "lowvis", "rules", "speedband",
-                                      *HARD_MIXES, *TWIN_MIXES), required=True)
+                                      *HARD_ROUNDS, *TWIN_MIXES), required=True)
     ap.add_argument("--out", type=Path, required=True)
     a = ap.parse_args()
     seed = HARD_ROUNDS[a.mix][1] if a.mix in HARD_ROUNDS else OTHER_SOURCES.get(a.mix, 1)
     source = a.source or getattr(a, f"seed{seed}")
     if source is None:
         ap.error(f"--mix {a.mix} needs --seed{seed} or --source")
-    if a.eval is None and a.mix not in ("seed3", "lowvis", "rules", "speedband", *HARD_MIXES, *TWIN_MIXES):
+    if a.eval is None and a.mix not in ("seed3", "lowvis", "rules", "speedband", *HARD_ROUNDS, *TWIN_MIXES):
         ap.error(f"--mix {a.mix} needs --eval")
-    if a.mix in HARD_MIXES and not a.scores:
-        ap.error(f"--mix {a.mix} needs --scores")
-    if a.mix in HARD_MIXES:
+    if a.mix in HARD_ROUNDS:
+        if not a.scores:
+            ap.error(f"--mix {a.mix} needs --scores")
         rows = HARD_RULES[HARD_ROUNDS[a.mix][0]](a.seed0, source, a.scores)
     elif a.mix == "seed3":
         rows = seed3_natural(a.seed0, source)
