@@ -1,32 +1,59 @@
-"""The model card (README.md beside the weights), written from the run's own figures.
+"""The model card (README.md beside the weights) and the model's history, written from the runs' own figures.
 
-Everything in the card comes from training.json (written by the training run) and the
-evaluation JSON (written by `privswarm eval`), so the card cannot claim a figure that was
-not measured.
+Everything in them comes from training.json (written by the training run), the evaluation JSON (written by
+`privswarm eval`) and the earlier stages' records, so neither can claim a figure that was not measured.
+
+The card is package data, shipped with the weights, and stays short: what the model is, its intended use, its
+figures, one paragraph on training and its limitations. The history directory (`docs/model-history/` for the
+shipped model, never installed) keeps the rest: `dataset.json` ({"note": ...}, what the training data was when it
+was more than one `privswarm dataset generate` output), one `training_stageN.json` per earlier stage, the
+evaluation records, and its README.md, whose generated part lists them with the model the shipped one replaced.
 """
 
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 from command_model import evaluate
 
+HISTORY_DIR = Path(__file__).resolve().parents[1] / "docs" / "model-history"
+"""The shipped model's history in a repository checkout (not part of the installed package)."""
 
-def _earlier_stages(model_dir: Path) -> list[str]:
-    """Lines for the stages a warm-started run (--init-from) continued, from their training_stageN.json."""
+HISTORY_MARKER = "<!-- Below this line: written by `privswarm train card`; edit the text above it. -->"
+"""The history README's hand-written preface (kept on every rewrite) ends at this line."""
+
+_REPO_ROOT = Path(__file__).resolve().parents[1]
+
+_DEFAULT_PREFACE = """# Model history
+
+How the model beside this directory's records was made: the training data, every stage, and the evaluation
+records. The model card beside the weights has the shipped figures.
+"""
+
+
+def _earlier_stages(history_dir: Path) -> list[str]:
+    """One line per stage the shipped run continued (--init-from), from their training_stageN.json."""
     lines = []
-    for path in sorted(model_dir.glob("training_stage*.json"), key=_stage_number):
+    for path in sorted(history_dir.glob("training_stage*.json"), key=_stage_number):
         st = json.loads(path.read_text())
-        if "averaged_from" in st:  # scripts/average_weights.py: no training of its own
-            lines.append(f"- Before that, stage {st['stage']}: `{st['command']}`: the element-wise mean of the "
+        if "averaged_from" in st:  # scripts/model/average_weights.py: no training of its own
+            lines.append(f"- Stage {st['stage']}: `{st['command']}`: the element-wise mean of the "
                          f"weights of {', '.join(st['averaged_from'])}, no training; {st['stopped']}.")
             continue
         last = st["history"][-1]
-        lines.append(f"- Before that, stage {st['stage']}: `{st['command']}` (dropout {st['dropout']}, lr {st['lr']}): "
+        lines.append(f"- Stage {st['stage']}: `{st['command']}` (dropout {st['dropout']}, lr {st['lr']}): "
                      f"{st['steps']} steps, {last['elapsed_s'] / 60:.1f} min, validation loss {last['val_loss']:.4f}; "
                      f"{st['stopped']}.")
     return lines
+
+
+def _stage_names(history_dir: Path | None) -> list[str]:
+    if history_dir is None:
+        return []
+    paths = sorted(history_dir.glob("training_stage*.json"), key=_stage_number)
+    return [str(json.loads(p.read_text())["stage"]) for p in paths]
 
 
 def _stage_number(path: Path) -> tuple[int, str]:
@@ -35,14 +62,19 @@ def _stage_number(path: Path) -> tuple[int, str]:
     return (int(digits) if digits else 0, path.name)
 
 
-def _averaged_line(model_dir: Path) -> list[str]:
-    """A line saying the weights are a mean of models (averaged.json from scripts/average_weights.py)."""
+def _natural(path: Path) -> list:
+    """stage3-eval-mpc.json sorts before stage36-eval-mpc.json and stage38-...: numbers compare as numbers."""
+    return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", path.name)]
+
+
+def _averaged_sentence(model_dir: Path) -> str:
+    """A sentence saying the weights are a mean of models (averaged.json from scripts/model/average_weights.py)."""
     path = model_dir / "averaged.json"
     if not path.exists():
-        return []
+        return ""
     names = [m["model"] for m in json.loads(path.read_text())["models"]]
-    return [f"- Weights: the element-wise mean of {len(names)} models' weights ({', '.join(names)}; "
-            "`scripts/average_weights.py`). The run figures below are those of the last one."]
+    return (f" The weights are the element-wise mean of {len(names)} models' weights ({', '.join(names)}; "
+            "`scripts/model/average_weights.py`); the run figures are those of the last one.")
 
 
 def _size_mb(directory: Path) -> float:
@@ -58,62 +90,77 @@ def _results(eval_jsons: list[Path]) -> dict[str, dict]:
     return results
 
 
-def write_card(model_dir: Path, eval_jsons: list[Path], train_command: str, eval_commands: list[str],
-               previous_jsons: list[Path] | None = None) -> Path:
-    """The card; `previous_jsons`: the model this one replaced, evaluated on the same splits, as a second table.
+def _shown(path: Path) -> str:
+    """A path as the card prints it: relative to the repository when inside it."""
+    try:
+        return Path(path).resolve().relative_to(_REPO_ROOT).as_posix()
+    except ValueError:
+        return str(path)
 
-    A `dataset.json` beside the weights ({"note": ...}) says what the run's training data was, when it was
-    more than one `privswarm dataset generate` output.
+
+def _run_summary(training: dict, train_command: str) -> str:
+    """The shipped run in one sentence group: command, optimiser, data size, stopping, wall time."""
+    cfg, m = training["config"], training["machine"]
+    return (f"`{train_command}`: AdamW (lr {cfg['lr']}, weight decay {cfg['weight_decay']}, betas 0.9/0.98), "
+            f"{cfg['warmup_ratio']:.0%} warm-up then linear decay, batch {cfg['batch_size']}, dropout "
+            f"{cfg['dropout']}, gradient clip {cfg['grad_clip']}, early stopping on validation loss (patience "
+            f"{cfg['patience']} evaluations every {cfg['eval_every']} steps); {training['train_examples']} training "
+            f"examples, {training['steps']} steps, full epochs: {training['epochs_completed']}, stopped: "
+            f"{training['stop_reason']}, best validation loss {training['best_val_loss']:.4f}; "
+            f"{training['wall_minutes']} min on {m['cores']} cores ({m['cpu']}), {m['threads']} torch threads, "
+            f"Python {m['python']}, torch {m['torch']}.")
+
+
+def write_card(model_dir: Path, eval_jsons: list[Path], train_command: str, eval_commands: list[str],
+               previous_jsons: list[Path] | None = None, history_dir: Path | None = None) -> Path:
+    """Write model_dir/README.md, and history_dir/README.md when a history directory is given.
+
+    `previous_jsons`: the model this one replaced, evaluated on the same splits; its table goes to the history,
+    so it needs `history_dir`. Nothing but README.md is written into model_dir.
     """
     model_dir = Path(model_dir)
+    if previous_jsons and history_dir is None:
+        raise ValueError("the replaced model's figures go to the history: give history_dir")
     training = json.loads((model_dir / "training.json").read_text())
     config = json.loads((model_dir / "config.json").read_text())
     cfg = training["config"]
     results = _results(eval_jsons)
-    data_note = model_dir / "dataset.json"
-    data_lines = [f"- Data: {json.loads(data_note.read_text())['note']}"] if data_note.exists() else []
     n_params = _param_count(model_dir)
-    m = training["machine"]
+    files = sorted(p.name for p in model_dir.iterdir() if p.is_file() and p.name != "README.md")
     lines = [
         "# PrivLLMSwarm default command model",
         "",
         "A GPT-2 (transformers `GPT2LMHeadModel`) trained from scratch on the synthetic caption -> command dataset "
-        "(`privswarm dataset generate`; see Training for the runs' data). It reads one UAV's caption and writes "
-        "one command of the swarm "
+        "(`privswarm dataset generate`). It reads one UAV's caption and writes one command of the swarm "
         "command language (`docs/commands.md`). The parties serve it under 3-party replicated secret sharing.",
         "",
-        "## Shape",
+        "## Model",
         "",
         f"- {config['n_layer']} layers, {config['n_embd']} wide, {config['n_head']} heads, {config['n_positions']} "
         f"positions, vocabulary {config['vocab_size']} (byte-level BPE, one token per digit), tied LM head; "
         f"{n_params / 1e6:.2f} M parameters; {_size_mb(model_dir):.1f} MB on disk with the tokenizer.",
         f"- Trained MPC-aware: {cfg['mpc_aware']}. With MPC-aware training, the training forward used the engine's "
-        "GELU (`accurate`) and its softmax exp (`command_model/mpc_aware.py`). Load it with "
+        "GELU (`accurate`) and its softmax exp (`parties/mpc_aware.py`). Load it with "
         "`command_model.generate.load_model(dir, 'mpc')` to get what the parties compute.",
         "- Prompt format: `<caption><|command|>`; the model writes the command and `<|endoftext|>`.",
+        f"- Files: {', '.join(f'`{f}`' for f in files)}. `training.json` is the training run's record "
+        "(configuration, loss history, machine).",
         "",
-        "## Training",
+        "## Intended use",
         "",
-        f"- Command: `{train_command}`",
-        *_averaged_line(model_dir),
-        *data_lines,
-        f"- AdamW (lr {cfg['lr']}, weight decay {cfg['weight_decay']}, betas 0.9/0.98), "
-        f"{cfg['warmup_ratio']:.0%} warm-up then linear decay, batch {cfg['batch_size']}, dropout {cfg['dropout']}, "
-        f"gradient clip {cfg['grad_clip']}; early stopping on validation loss (patience {cfg['patience']} "
-        f"evaluations every {cfg['eval_every']} steps).",
-        f"- {training['train_examples']} training examples; {training['steps']} steps, "
-        f"{training['epochs_completed']} full epochs; stopped: {training['stop_reason']}; "
-        f"best validation loss {training['best_val_loss']:.4f}.",
-        *_earlier_stages(model_dir),
-        f"- Wall time: {training['wall_minutes']} min on {m['cores']} cores ({m['cpu']}), {m['threads']} torch "
-        f"threads, Python {m['python']}, torch {m['torch']}.",
+        "- The command source of the PrivLLMSwarm swarm: `privswarm model share` (or `privswarm deploy init`) splits "
+        "it into one weight-share file per party, and the parties generate each UAV's command under secret sharing "
+        "from the caption its node writes. `privswarm eval` and the node's plaintext command source run it in "
+        "plaintext.",
+        "- Inputs: captions like the synthetic dataset's, in its four training style families. It is a "
+        "research and demonstration model; a command it writes is flown only after "
+        "`uav_node.language.commands.parse` and the onboard safety guard have accepted it.",
         "",
         "## Evaluation",
         "",
+        evaluate.table(results),
+        "",
     ]
-    for cmd in eval_commands:
-        lines.append(f"- `{cmd}`")
-    lines += ["", evaluate.table(results), ""]
     full = results.get("model (mpc) / test")
     if full is not None:
         def verdict(value: float, target: float) -> str:
@@ -123,16 +170,10 @@ def write_card(model_dir: Path, eval_jsons: list[Path], train_command: str, eval
         lines.append(f"- Targets on the test split (n = {full['n']}): exact match >= 95 %: {100 * em:.2f} % "
                      f"({verdict(em, 0.95)}); parse rate >= 99.5 %: {100 * pr:.2f} % ({verdict(pr, 0.995)}); "
                      f"cosine >= 0.98: {cos:.4f} ({verdict(cos, 0.98)}).")
-        if "exact_match_by_rule" in full:
-            lines += ["", "Exact match on the test split by the expert rule that decides each caption "
-                      "(`scenarios/expert.py`):", "", evaluate.rule_table(full["exact_match_by_rule"])]
-    if previous_jsons:
-        lines += ["", "The model this one replaced, evaluated the same way on the same splits:", "",
-                  evaluate.table({f"previous {k}": v for k, v in _results(previous_jsons).items()}), ""]
     agreement = {k: v["agreement_with_secure"] for k, v in results.items() if "agreement_with_secure" in v}
     for k, v in agreement.items():
         lines.append(f"- {k}: the secure output is identical to the MPC-aware plaintext output for {100 * v:.1f} % "
-                     "of the captions.")
+                     f"of the {results[k]['n']} captions.")
     if not agreement:
         lines.append("- This model was not evaluated under secret sharing (`privswarm eval --functions secure`): "
                      "no secure-vs-plaintext figure is claimed for it.")
@@ -141,17 +182,79 @@ def write_card(model_dir: Path, eval_jsons: list[Path], train_command: str, eval
         "Here `test` is the dataset's test split, which uses the training caption styles. `heldout` is a caption "
         "family that no training sample uses: an upper-case telegraphic log. The untuned baseline has the same "
         "shape and tokenizer with random weights. The expert text is the label itself, which gives the upper bound "
-        "of every metric. Cosine and BERTScore-style F1 use all-MiniLM-L6-v2 (`scenarios/text_metrics.py`).",
+        "of every metric. Cosine and BERTScore-style F1 use all-MiniLM-L6-v2 (`command_model/text_metrics.py`).",
+    ]
+    if full is not None and "exact_match_by_rule" in full:
+        lines += ["", "Exact match on the test split by the expert rule that decides each caption "
+                  "(`uav_node/language/expert.py`):", "", evaluate.rule_table(full["exact_match_by_rule"])]
+    if eval_commands:
+        lines += ["", "### Reproducing the evaluation", ""]
+        lines += [f"- `{cmd}`" for cmd in eval_commands]
+    stages = _stage_names(history_dir)
+    earlier = (f" It continued {len(stages)} recorded earlier stages (stage {stages[0]} to stage {stages[-1]}: "
+               "warm-started fine-tuning runs and weight averages)." if stages else "")
+    pointer = (f" Every stage's command, training mix and measured figures: `{_shown(history_dir)}/README.md` "
+               "in the repository." if history_dir is not None else "")
+    lines += [
+        "",
+        "## Training",
+        "",
+        f"Supervised fine-tuning (`privswarm train sft`) on synthetic captions only. The last run: "
+        f"{_run_summary(training, train_command)}{_averaged_sentence(model_dir)}{earlier}{pointer}",
         "",
         "## Limitations",
         "",
-        "- The model was trained on synthetic captions only. Phrasing far from the four training families "
-        "degrades it, as the held-out row shows.",
-        "- A command is flown only after `uav_node.commands.parse` and the onboard safety guard have accepted it.",
     ]
+    heldout = results.get("model (mpc) / heldout")
+    if heldout is not None:
+        test = f", against {100 * full['exact_match']:.2f} % on the test split" if full is not None else ""
+        lines.append(f"- Phrasing far from the training styles: on the held-out caption family the exact match is "
+                     f"only {100 * heldout['exact_match']:.2f} % (n = {heldout['n']}; the right command type "
+                     f"{100 * heldout['field_accuracy']['type']:.2f} %){test}. Do not rely on it for captions "
+                     "the synthetic dataset does not produce.")
+    lines.append("- The model was trained on synthetic captions only, in four caption style families.")
+    secure = [v for k, v in results.items() if k.startswith("model (secure)")]
+    if secure:
+        lines.append(f"- The secure evaluation covers {sum(v['n'] for v in secure)} test captions: secret-shared "
+                     "generation is slow on CPU.")
+    lines.append("- A command is flown only after `uav_node.language.commands.parse` and the onboard safety guard "
+                 "have accepted it.")
     card = model_dir / "README.md"
     card.write_text("\n".join(lines) + "\n")
+    if history_dir is not None:
+        write_history(Path(history_dir), model_dir, train_command, previous_jsons or [])
     return card
+
+
+def write_history(history_dir: Path, model_dir: Path, train_command: str, previous_jsons: list[Path]) -> Path:
+    """history_dir/README.md: its hand-written preface, then the data note, the stages and the eval records."""
+    history_dir.mkdir(parents=True, exist_ok=True)
+    path = history_dir / "README.md"
+    old = path.read_text() if path.exists() else ""
+    preface = old.split(HISTORY_MARKER)[0].rstrip() if HISTORY_MARKER in old else _DEFAULT_PREFACE.rstrip()
+    training = json.loads((model_dir / "training.json").read_text())
+    last = training["history"][-1]
+    lines = [preface, "", HISTORY_MARKER, ""]
+    data_note = history_dir / "dataset.json"
+    if data_note.exists():
+        lines += ["## Data", "", json.loads(data_note.read_text())["note"], ""]
+    lines += ["## Stages", "", *_earlier_stages(history_dir),
+              f"- The shipped weights (`{_shown(model_dir)}/training.json`): {_run_summary(training, train_command)} "
+              f"Last validation loss {last['val_loss']:.4f} at step {last['step']}.", ""]
+    records = sorted(history_dir.glob("*eval*.json"), key=_natural)
+    if records:
+        lines += ["## Evaluation records", ""]
+        for rec in records:
+            report = json.loads(rec.read_text())
+            rows = "; ".join(f"{k}: {100 * v['exact_match']:.2f} % exact match (n = {v['n']})"
+                             for k, v in report["results"].items())
+            lines.append(f"- `{rec.name}` (`{report['model']}`, functions {report['functions']}): {rows}.")
+        lines.append("")
+    if previous_jsons:
+        lines += ["The model the shipped one replaced, evaluated the same way on the same splits:", "",
+                  evaluate.table({f"previous {k}": v for k, v in _results(previous_jsons).items()}), ""]
+    path.write_text("\n".join(lines).rstrip() + "\n")
+    return path
 
 
 def _param_count(model_dir: Path) -> int:

@@ -126,8 +126,8 @@ def _expert_rules(rows: list[dict]) -> list[str] | None:
     """The expert rule that decides each row's state, or None when a row has no state (a foreign dataset)."""
     if not all("state" in r for r in rows):
         return None
-    from scenarios.expert import decide
-    from scenarios.mission_state import MissionState
+    from uav_node.language.expert import decide
+    from uav_node.language.mission_state import MissionState
 
     return [decide(MissionState.model_validate(r["state"])).rule for r in rows]
 
@@ -139,9 +139,18 @@ def card(
     train_command: str = typer.Option(..., help="the command line that trained the model"),
     eval_command: list[str] = typer.Option([], "--eval-command", help="the command lines that evaluated it"),
     previous_json: list[Path] = typer.Option([], "--previous-json",
-                                             help="report(s) of the model this one replaces, on the same splits"),
+                                             help="report(s) of the model this one replaces, on the same splits "
+                                             "(a table in the history README)"),
+    history_dir: Path = typer.Option(None, help="the model's history (dataset.json, training_stageN.json, eval "
+                                     "records); its README.md is rewritten below its preface. Default: "
+                                     "docs/model-history for the shipped model in a repository checkout"),
 ) -> None:
-    """Write the model card (README.md) from the run's training and evaluation figures."""
-    from command_model.card import write_card
+    """Write the model card (README.md) from the run's figures, and the history README when there is a history."""
+    from command_model.card import HISTORY_DIR, write_card
 
-    typer.echo(f"wrote {write_card(model_dir, eval_json, train_command, eval_command, previous_json)}")
+    if history_dir is None and model_dir.resolve() == DEFAULT_MODEL_DIR.resolve() and HISTORY_DIR.is_dir():
+        history_dir = HISTORY_DIR
+    if previous_json and history_dir is None:
+        raise typer.BadParameter("--previous-json needs --history-dir (the replaced model's table goes there)")
+    card = write_card(model_dir, eval_json, train_command, eval_command, previous_json, history_dir)
+    typer.echo(f"wrote {card}" + (f" and {history_dir / 'README.md'}" if history_dir is not None else ""))

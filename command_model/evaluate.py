@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from uav_node import commands as cl
+from uav_node.language import commands as cl
 
 COORD_TOLERANCE_M = 0.5  # the issue's "coordinates within 0.5 m"
 SPEED_TOLERANCE_MS = 0.05  # speeds are written to 0.1 m/s: this is "the same number"
@@ -76,7 +76,7 @@ def command_metrics(preds: list[str], refs: list[str]) -> dict:
 
 
 def exact_match_by_rule(preds: list[str], refs: list[str], rules: list[str]) -> dict[str, dict]:
-    """Exact match per expert rule (`scenarios.expert.decide(state).rule`), with each rule's row count.
+    """Exact match per expert rule (`uav_node.language.expert.decide(state).rule`), with each rule's row count.
 
     Why: the command kinds hide which comparison failed (Return to home comes from four rules, Land from
     three), and the model's errors are concentrated in the rules that compare a reading with a threshold.
@@ -98,7 +98,7 @@ def rule_table(by_rule: dict[str, dict]) -> str:
 
 def similarity_metrics(preds: list[str], refs: list[str], embedder=None) -> dict:
     """Cosine of sentence embeddings and BERTScore-style F1 (all-MiniLM-L6-v2, offline)."""
-    from scenarios import text_metrics as tm
+    from command_model import text_metrics as tm
 
     cos = tm.cosine_similarity(preds, refs, embedder=embedder)
     f1 = tm.bertscore_f1(preds, refs, embedder=embedder)

@@ -12,8 +12,8 @@ from pathlib import Path
 
 import torch
 
-from command_model import mpc_aware
 from command_model.tokenizer import COMMAND_TOKEN, EOS_TOKEN, load_tokenizer
+from parties import mpc_aware
 
 MAX_COMMAND_TOKENS = 48  # the longest canonical command is ~40 tokens with one token per digit
 

@@ -1,6 +1,6 @@
 """Commands generated under 3-party secret sharing, for `privswarm eval --functions secure`.
 
-The three parties run in this process on threads (protocol.runner.run_local), over the
+The three parties run in this process on threads (protocol.mpc.runner.run_local), over the
 in-memory transport: the same SecureGPT2 the daemons serve, with the weights shared by
 party 0 and each batch of one-hot prompts shared by party 1 (standing in for the UAVs,
 which share at source in a deployment).  Prompts are left-padded into one batch, as the
@@ -22,7 +22,7 @@ SECURE_TIMEOUT_S = 1800.0  # one batch's whole secure generation on two shared c
 def _party_program(party, config, weights: dict[str, torch.Tensor], padded: torch.Tensor, lengths: list[int],
                    vocab: int, eos_id: int, max_new: int) -> list[list[int]]:
     from parties.gpt2 import SecureGPT2
-    from protocol import io
+    from protocol.mpc import io
 
     torch.set_num_threads(1)
     shared = {k: io.share_from_party(party, 0, v, v.shape) for k, v in weights.items()}
@@ -37,7 +37,7 @@ def secure_generate_commands(model_dir: Path, captions: list[str], batch_size: i
     """The command the parties generate for each caption (revealed here, for evaluation only)."""
     from parties.gpt2 import usable_steps
     from parties.weights import load_hf_gpt2
-    from protocol.runner import run_local
+    from protocol.mpc.runner import run_local
 
     config, weights = load_hf_gpt2(model_dir)
     tokenizer = load_tokenizer(model_dir)

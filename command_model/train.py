@@ -2,7 +2,7 @@
 
 The seed's recipe (GPT-2, AdamW, learning rate with warm-up and linear decay, early
 stopping on validation loss) scaled to a 4-layer, 256-wide GPT-2 trained from scratch on
-two CPU cores.  The forward is the MPC-aware one by default (command_model.mpc_aware), so
+two CPU cores.  The forward is the MPC-aware one by default (parties.mpc_aware), so
 the trained model behaves in plaintext as it will under secret sharing.
 
 Checkpoints (`<out>/checkpoint/`) hold the model, optimizer, scheduler, RNG and loop state;
@@ -22,7 +22,7 @@ from pathlib import Path
 
 import torch
 
-from command_model import data, mpc_aware
+from command_model import data
 from command_model.tokenizer import (
     COMMAND_TOKEN,
     EOS_TOKEN,
@@ -31,6 +31,7 @@ from command_model.tokenizer import (
     save_tokenizer,
     train_tokenizer,
 )
+from parties import mpc_aware
 
 # Default shape: the issue's (and bench gpt2's `small`): 4 layers, 256 wide, 4 heads, 128 positions.
 N_LAYER, N_EMBD, N_HEAD, N_POSITIONS = 4, 256, 4, 128
@@ -117,7 +118,7 @@ def validation_loss(model, batches: list[dict]) -> float:
 
 
 def machine_facts() -> dict:
-    from protocol.machine import cpu_model
+    from protocol.bench.machine import cpu_model
 
     return {"cpu": cpu_model(), "cores": os.cpu_count(),
             "python": platform.python_version(), "torch": torch.__version__, "threads": torch.get_num_threads()}

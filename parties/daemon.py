@@ -7,7 +7,7 @@ Flow of a request (all keys under privswarm/<deployment>/):
   parties run the named program in one MPC session (engine over ZenohTransport)
   party   --res/<client>/<request id>/<party>-->  client (its re-randomised component)
   or      --err/<client>/<request id>/<party>-->  client (a reason; never a secret)
-The schedule depends only on public metadata (protocol.messages.RequestHeader's
+The schedule depends only on public metadata (protocol.net.messages.RequestHeader's
 public digest).  Bad requests are rejected with a logged reason and the daemon
 keeps serving; a failed MPC session (timeout, lost peer) fails its batch only.
 When a link it dials (to a party j < its own index) comes up, a party echoes over it
@@ -32,14 +32,15 @@ from parties import generation
 from parties.link_check import LinkChecker
 from parties.programs import REGISTRY, ProgramError, lookup
 from parties.schedule import DEFAULT_ARRIVAL_DEADLINE_S, Scheduler
-from protocol import io, messages
-from protocol.errors import FrameError, ProtocolError
-from protocol.party import new_session_id
-from protocol.pki import PARTY_ROLES, load_deployment, uav_name
+from protocol.mpc import io
+from protocol.mpc.errors import FrameError, ProtocolError
+from protocol.mpc.party import new_session_id
+from protocol.net import messages
+from protocol.net.keys import KeySpace
+from protocol.pki.deployment import PARTY_ROLES, load_deployment, uav_name
 
 log = logging.getLogger("privswarm.party")
 
-ROOT = "privswarm"
 LEADER = 0
 SEEN_REQUEST_MEMORY = 100_000
 """How many recent request ids a party remembers to refuse replays."""
@@ -116,7 +117,7 @@ class PartyDaemon:
         self.config = config
         self.index = config.party
         self.role = PARTY_ROLES[config.party]
-        self.base = f"{ROOT}/{config.deployment}"
+        self.keys = KeySpace(config.deployment)
         self._events: queue.SimpleQueue = queue.SimpleQueue()
         self._stop = threading.Event()
         self._pending: dict[str, tuple[messages.RequestHeader, list[io.ClientInput]]] = {}
@@ -145,8 +146,8 @@ class PartyDaemon:
         return [uav_name(i) for i in range(16)]
 
     def start(self) -> None:
-        from protocol import zenoh_config as zc
-        from protocol.zenoh_acl import party_acl
+        from protocol.net import zenoh_config as zc
+        from protocol.net.zenoh_acl import party_acl
 
         cfg = self.config
         if cfg.model_shares is not None:
@@ -177,22 +178,22 @@ class PartyDaemon:
         """Open the zenoh session and declare everything this party listens and publishes on."""
         import zenoh
 
-        from protocol import zenoh_config as zc
-        from protocol.zenoh_transport import PartyPresence
+        from protocol.net import zenoh_config as zc
+        from protocol.net.zenoh_transport import PartyPresence
 
         self.session = zenoh.open(zc.build_config(self._zenoh_settings))
         self.presence = PartyPresence(self.session, self.config.deployment, self.role)
         put = self._events.put
         self._entities.append(self.session.declare_subscriber(
-            f"{self.base}/req/*/*/{self.index}",
+            self.keys.requests_to(self.index),
             lambda s: put(("req", str(s.key_expr), s.payload.to_bytes()))))
         self._entities.append(self.session.declare_subscriber(
-            f"{self.base}/ctl/*/{self.index}",
+            self.keys.control("*", self.index),
             lambda s: self._on_ctl_sample(str(s.key_expr), s.payload.to_bytes())))
         for j in range(3):
             if j != self.index:
                 self._ctl_pubs[j] = self.session.declare_publisher(
-                    f"{self.base}/ctl/{self.index}/{j}", congestion_control=zenoh.CongestionControl.BLOCK,
+                    self.keys.control(self.index, j), congestion_control=zenoh.CongestionControl.BLOCK,
                     reliability=zenoh.Reliability.RELIABLE)
         self.presence.add_listener(self._on_presence)
         for role in self.presence.alive():  # tokens seen before the listener was added
@@ -292,24 +293,19 @@ class PartyDaemon:
 
     # -- requests -----------------------------------------------------------------
     def _on_request(self, key: str, payload: bytes) -> None:
-        parts = key.split("/")
-        if len(parts) != 6:
+        parsed = self.keys.parse_request(key)
+        if parsed is None:
             log.warning(_kv(event="request_rejected", reason="malformed key"))
             return
-        client, request_id = parts[3], parts[4]
+        client, request_id, _ = parsed
         try:
             header, inputs = messages.decode_request(payload, self.index)
             if (header.client, header.request_id, header.deployment) != (client, request_id, self.config.deployment):
                 raise messages.MessageError("request key and header disagree")
             if request_id in self._seen:
                 raise messages.MessageError("duplicate request id (replayed request)")
-            shapes = [tuple(s.shape) for s in header.inputs]
-            if header.program == generation.PROGRAM:
-                if [s.name for s in header.inputs] != ["prompt"]:
-                    raise ProgramError("gpt2.generate takes one input, 'prompt'")
-                generation.check_request(self.model, shapes, [s.frac for s in header.inputs], header.params)
-            else:
-                lookup(header.program, [s.name for s in header.inputs], header.params, shapes)
+            lookup(header.program, [s.name for s in header.inputs], header.params,
+                   [tuple(s.shape) for s in header.inputs], [s.frac for s in header.inputs], self.model)
         except (FrameError, ProgramError) as exc:
             log.warning(_kv(event="request_rejected", client=client, request=request_id[:16], reason=str(exc)))
             self._send_error(client, request_id, str(exc))
@@ -328,7 +324,7 @@ class PartyDaemon:
     def _send_error(self, client: str, request_id: str, reason: str) -> None:
         if not (client and request_id) or "/" in client + request_id or "*" in client + request_id:
             return
-        self._put(f"{self.base}/err/{client}/{request_id}/{self.index}",
+        self._put(self.keys.client_key("err", client, request_id, self.index),
                   messages.encode_error(request_id, self.index, reason))
 
     def _put(self, key: str, payload: bytes) -> None:
@@ -428,7 +424,7 @@ class PartyDaemon:
 
     # -- secure computation ----------------------------------------------------------
     def _run_batch(self, session_id: bytes, request_ids: list[str]) -> None:
-        from protocol.zenoh_transport import run_party
+        from protocol.net.zenoh_transport import run_party
 
         entries = [self._pending.pop(rid, None) for rid in request_ids]
         started = time.perf_counter()
@@ -450,7 +446,7 @@ class PartyDaemon:
                     self._send_error(entry[0].client, rid, f"secure computation failed: {reason}")
             return
         for rid, (header, _), outs in zip(request_ids, entries, outputs, strict=True):
-            self._put(f"{self.base}/res/{header.client}/{rid}/{self.index}",
+            self._put(self.keys.client_key("res", header.client, rid, self.index),
                       messages.encode_result(bytes.fromhex(rid), self.index, outs))
             self.served += 1
         log.info(_kv(event="batch_done", session=session_id.hex()[:16], requests=len(request_ids),
@@ -474,16 +470,16 @@ def _batch_program(ctx, entries, model):
                 for idx, (spec, inp) in enumerate(zip(header.inputs, inputs, strict=True))
             })
     outputs: list[dict | None] = [None] * len(entries)
-    groups: dict[str, list[int]] = {}
+    groups: dict[tuple[str, str], list[int]] = {}
     for k, (header, _) in enumerate(entries):
-        if header.program == generation.PROGRAM:
-            groups.setdefault(json.dumps(header.params, sort_keys=True), []).append(k)
-    for members in groups.values():
-        params = entries[members[0]][0].params
-        with ctx.label(generation.PROGRAM):
-            tokens = generation.run_batched(ctx, model, [shares_per_request[k]["prompt"] for k in members], params)
-        for k, t in zip(members, tokens, strict=True):
-            outputs[k] = {"tokens": t}
+        if REGISTRY[header.program].batched is not None:
+            groups.setdefault((header.program, json.dumps(header.params, sort_keys=True)), []).append(k)
+    for (name, _), members in groups.items():
+        with ctx.label(name):
+            outs = REGISTRY[name].batched(ctx, model, [shares_per_request[k] for k in members],
+                                          entries[members[0]][0].params)
+        for k, out in zip(members, outs, strict=True):
+            outputs[k] = out
     for k, (header, _) in enumerate(entries):
         if outputs[k] is None:
             with ctx.label(header.program):

@@ -14,12 +14,12 @@ from pathlib import Path
 import torch
 
 from parties.gpt2 import GPT2Shape, SecureGPT2
-from parties.programs import ProgramError
+from parties.programs import ProgramError, register
 from parties.weights import Manifest, PartyShares, load_party_shares, party_weights
-from protocol.party import Party
-from protocol.ring import RING_DTYPE
-from protocol.ring_matmul import RightLimbCache
-from protocol.shares import AShare, cat
+from protocol.mpc.arith import RightLimbCache
+from protocol.mpc.party import Party
+from protocol.mpc.ring import RING_DTYPE
+from protocol.mpc.shares import AShare, cat
 
 PROGRAM = "gpt2.generate"
 PARAMS = {"max_new_tokens": (int,), "eos_id": (int,)}
@@ -35,7 +35,7 @@ class LoadedModel:
     shares: PartyShares
     shape: GPT2Shape
     limb_cache: RightLimbCache = field(default_factory=RightLimbCache, repr=False)
-    """The weight matrices' limbs (protocol.ring_matmul), made in the first batch and kept with the shares."""
+    """The weight matrices' limbs (protocol.mpc.ring_matmul), made in the first batch and kept with the shares."""
 
     @classmethod
     def load(cls, share_dir: Path, party: int, expected_hash: str | None) -> LoadedModel:
@@ -50,11 +50,8 @@ def check_request(model: LoadedModel | None, shapes: list[tuple[int, ...]], frac
     """Refuse, before any computation, a generate request the model cannot take."""
     if model is None:
         raise ProgramError("this deployment serves no model (start the parties with --model-shares)")
-    if set(params) - set(PARAMS) or "max_new_tokens" not in params:
+    if "max_new_tokens" not in params:  # the registry has checked the names and types
         raise ProgramError("gpt2.generate takes max_new_tokens and optionally eos_id")
-    for key, value in params.items():
-        if isinstance(value, bool) or not isinstance(value, PARAMS[key]):
-            raise ProgramError(f"parameter '{key}' of gpt2.generate must be an integer")
     (shape,) = shapes
     s = model.shape
     new = params["max_new_tokens"]
@@ -87,3 +84,12 @@ def run_batched(ctx: Party, model: LoadedModel, prompts: list[AShare], params: d
     tokens = secure.generate(cat(padded, dim=0), [p.shape[1] for p in prompts], params["max_new_tokens"],
                              eos_id=eos, stop_at_eos=eos is not None)
     return [tokens[k : k + 1] for k in range(len(prompts))]
+
+
+def _generate_batch(ctx: Party, model: LoadedModel, inputs: list[dict[str, AShare]], params: dict
+                    ) -> list[dict[str, AShare]]:
+    return [{"tokens": t} for t in run_batched(ctx, model, [ins["prompt"] for ins in inputs], params)]
+
+
+register(PROGRAM, ("prompt",), None, "greedy generation on the deployment's shared model", PARAMS,
+         model_check=check_request, batched=_generate_batch)

@@ -19,12 +19,12 @@ from dataclasses import dataclass, field
 
 import torch
 
-from protocol import approx, arith, compare, io, nonlinear
-from protocol.errors import ProtocolError
-from protocol.party import Party
-from protocol.ring import FRAC_BITS, RING_DTYPE, encode
-from protocol.ring_matmul import RightLimbCache, additive_matmul, ring_matmul
-from protocol.shares import AShare, cat
+from protocol.mpc import approx, arith, compare, io, nonlinear
+from protocol.mpc.arith import RightLimbCache
+from protocol.mpc.errors import ProtocolError
+from protocol.mpc.party import Party
+from protocol.mpc.ring import RING_DTYPE, encode
+from protocol.mpc.shares import AShare, cat
 
 Weight = AShare | torch.Tensor
 
@@ -62,13 +62,6 @@ class KVCache:
         return cls([None] * n_layer, [None] * n_layer)
 
 
-def _linear(x: AShare, w: Weight, b: Weight | None) -> AShare:
-    y = arith.matmul(x, w) if isinstance(w, AShare) else arith.matmul_public(x, w)
-    if b is None:
-        return y
-    return y + (b if isinstance(b, AShare) else b.to(torch.float64))
-
-
 def _scores(q: AShare, k: AShare, head_dim: int) -> tuple[AShare, float]:
     """q k^T and the softmax temperature still to apply: for a power-of-two sqrt(head_dim)
     (GPT-2's 64) the division is folded into the product's truncation, exact to an ulp
@@ -90,16 +83,11 @@ def _residual_projection(x: AShare, inp: AShare, w: Weight, b: Weight | None) ->
     may differ by an ulp from the mean of the truncated outputs, as any truncated mean does."""
     n = w.shape[-1]
     if n & (n - 1):
-        out = x + _linear(inp, w, b)
+        out = x + arith.linear(inp, w, b)
         return out, None
     party = inp.party
-    if isinstance(w, AShare):
-        z = additive_matmul(inp, w)
-        w_frac = w.frac
-    else:
-        w_frac = FRAC_BITS
-        z = ring_matmul(inp.a, encode(w.to(torch.float64), w_frac))
-    rest = x if b is None else x + (b if isinstance(b, AShare) else b.to(torch.float64))
+    z, w_frac = arith.additive_product(party, inp, w), arith.frac_of(w)
+    rest = x if b is None else x + arith.operand(b)
     if rest.frac != inp.frac:
         raise ProtocolError("the residual and the projection's input must share a fixed-point scale")
     with party.label("matmul"):
@@ -128,12 +116,12 @@ class SecureGPT2:
     """(phase, rounds) of the last generate(), one entry per entry of `timings`."""
     step_cpu: list[tuple[str, float]] = field(default_factory=list, repr=False)
     """(phase, CPU seconds of this party's thread) of the last generate(), one entry per entry of `timings`
-    (protocol.parallel branches run on threads of their own and are not counted: see step_process_cpu)."""
+    (protocol.mpc.parallel branches run on threads of their own and are not counted: see step_process_cpu)."""
     step_process_cpu: list[tuple[str, float]] = field(default_factory=list, repr=False)
     """(phase, CPU seconds of the whole process: all threads, incl. the transport's) per entry of `timings`;
     a party's own figure when it runs in a process of its own."""
     limb_cache: RightLimbCache | None = field(default=None, repr=False)
-    """Limbs of the weight matrices as matmul right operands (protocol.ring_matmul); a daemon passes its
+    """Limbs of the weight matrices as matmul right operands (protocol.mpc.ring_matmul); a daemon passes its
     model's, which outlives the session, so they are made once per daemon; None: this object's own."""
     _wte_t: Weight | None = field(default=None, repr=False)
 
@@ -162,22 +150,21 @@ class SecureGPT2:
                 tok = AShare(self.party, onehot.a @ table, onehot.b @ table, onehot.frac + self.frac)
             tok = tok if tok.frac == self.frac else arith.rescale(tok, self.frac)
             wpe = self.w("transformer.wpe.weight")
-            pos = wpe[positions] if isinstance(wpe, AShare) else wpe[positions].to(torch.float64)
+            pos = arith.operand(wpe[positions])
             return tok + pos
 
     @property
     def frac(self) -> int:
         wte = self.w("transformer.wte.weight")
-        return wte.frac if isinstance(wte, AShare) else 18
+        return arith.frac_of(wte)
 
     def _ln_linear(self, x: AShare, mean: AShare | None, ln: str, w: str | Weight, b: str | None) -> AShare:
         """LayerNorm `ln` of x, then the linear layer w, b (nonlinear.layernorm_linear: 2 rounds fewer)."""
         gamma, beta = self.w(ln + ".weight"), self.w(ln + ".bias")
         weight = self.w(w) if isinstance(w, str) else w
         bias = None if b is None else self.w(b)
-        return nonlinear.layernorm_linear(x, gamma if isinstance(gamma, AShare) else gamma.to(torch.float64),
-                                          beta if isinstance(beta, AShare) else beta.to(torch.float64), weight,
-                                          bias, self.shape.layer_norm_epsilon, mean)
+        return nonlinear.layernorm_linear(x, arith.operand(gamma), arith.operand(beta), weight, bias,
+                                          self.shape.layer_norm_epsilon, mean)
 
     def _attention(self, i: int, residual: AShare, mean: AShare | None, cache: KVCache | None,
                    mask: torch.Tensor) -> tuple[AShare, AShare | None]:

@@ -14,7 +14,7 @@ never reached a resumed party, which kept receiving requests and joined no
 session.  Neither side can see it in zenoh's API.
 
 What is done: a party checks every link it connects (party i connects to the
-parties j < i, protocol.zenoh_config.party_settings) when the peer's liveliness
+parties j < i, protocol.net.zenoh_config.party_settings) when the peer's liveliness
 token appears: it sends `ping` on its control channel to the peer and waits for
 the `pong`.  No echo within the timeout means one direction is dead, and the
 daemon reopens its zenoh session (parties.daemon): that closes its sockets, so

@@ -11,11 +11,12 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
-from protocol import arith, compare, nonlinear
-from protocol.errors import ProtocolError
-from protocol.messages import MAX_INPUT_ELEMENTS
-from protocol.shares import AShare, broadcast_shape
+from protocol.mpc import arith, compare, nonlinear
+from protocol.mpc.errors import ProtocolError
+from protocol.mpc.shares import AShare, broadcast_shape
+from protocol.net.messages import MAX_INPUT_ELEMENTS
 
 ProgramFn = Callable[[dict[str, AShare], dict], dict[str, AShare]]
 
@@ -25,6 +26,10 @@ class ProgramError(ProtocolError):
 
 
 ShapeCheck = Callable[[list[tuple[int, ...]], dict], None]
+ModelCheck = Callable[[Any, list[tuple[int, ...]], list[int], dict], None]
+"""(model, input shapes, input fracs, params) -> None, or ProgramError: a model program's own request check."""
+BatchFn = Callable[[Any, Any, list[dict[str, AShare]], dict], list[dict[str, AShare]]]
+"""(party, model, each request's input shares, the shared params) -> each request's outputs, in one forward."""
 
 
 @dataclass(frozen=True)
@@ -36,6 +41,11 @@ class Program:
     description: str
     check: ShapeCheck | None = None
     """Raises ProgramError for input shapes or parameter values the program cannot take."""
+    model_check: ModelCheck | None = None
+    """For a program on the deployment's model: raises ProgramError for a request that model cannot take."""
+    batched: BatchFn | None = None
+    """For a program on the deployment's model: requests with the same parameters run as one batch (then `fn` is
+    unused); every round of the batch is shared by its requests."""
 
 
 def _unary(fn: Callable[[AShare], AShare]) -> ProgramFn:
@@ -45,9 +55,12 @@ def _unary(fn: Callable[[AShare], AShare]) -> ProgramFn:
 REGISTRY: dict[str, Program] = {}
 
 
-def register(name: str, inputs: tuple[str, ...], fn: ProgramFn, description: str,
-             params: dict[str, tuple[type, ...]] | None = None, check: ShapeCheck | None = None) -> None:
-    REGISTRY[name] = Program(name, inputs, params or {}, fn, description, check)
+def register(name: str, inputs: tuple[str, ...], fn: ProgramFn | None, description: str,
+             params: dict[str, tuple[type, ...]] | None = None, check: ShapeCheck | None = None,
+             model_check: ModelCheck | None = None, batched: BatchFn | None = None) -> None:
+    if (fn is None) == (batched is None):
+        raise ValueError(f"program {name!r} needs exactly one of fn and batched")
+    REGISTRY[name] = Program(name, inputs, params or {}, fn, description, check, model_check, batched)
 
 
 # -- shape and parameter checks: run by `lookup` on the public metadata, so a request the
@@ -118,12 +131,13 @@ register(
 )
 
 
-def lookup(name: str, input_names: list[str], params: dict,
-           shapes: list[tuple[int, ...]] | None = None) -> Program:
+def lookup(name: str, input_names: list[str], params: dict, shapes: list[tuple[int, ...]] | None = None,
+           fracs: list[int] | None = None, model: Any = None) -> Program:
     """Check a request against the registry before any party starts computing.
 
     With `shapes` (the request's public input shapes), also checks that the program
-    can take them and its parameter values.
+    can take them and its parameter values; a program on the deployment's model also checks the request
+    against `model` (with the inputs' `fracs`).
     """
     program = REGISTRY.get(name)
     if program is None:
@@ -139,4 +153,6 @@ def lookup(name: str, input_names: list[str], params: dict,
         raise ProgramError("ops.gelu variant must be 'accurate' or 'paper'")
     if shapes is not None and program.check is not None:
         program.check([tuple(s) for s in shapes], params)
+    if shapes is not None and program.model_check is not None:
+        program.model_check(model, [tuple(s) for s in shapes], list(fracs or []), params)
     return program

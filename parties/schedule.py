@@ -15,7 +15,7 @@ import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
 
-from protocol.transport import NUM_PARTIES
+from protocol.mpc.transport import NUM_PARTIES
 
 DEFAULT_ARRIVAL_DEADLINE_S = 10.0
 """How long the leader waits for the last party to report a request before rejecting it."""

@@ -12,7 +12,7 @@ components and writes
                           SHA-256 and size of every party file.
 
 Components 0 and 1 are drawn from AES-CTR streams under two fresh 128-bit OS
-seeds (`protocol.prg.fresh_key`), component 2 is the difference, so any one
+seeds (`protocol.mpc.prg.fresh_key`), component 2 is the difference, so any one
 party file (two components) is uniformly random whatever the weights are.  The
 seeds live only in memory while `share_model` runs.  Each party then calls
 `load_party_shares` on its own file, which checks the manifest and the file's
@@ -42,13 +42,13 @@ from typing import TYPE_CHECKING
 import torch
 from pydantic import BaseModel, ConfigDict, ValidationError
 
-from protocol.prg import PRG, fresh_key
-from protocol.ring import FRAC_BITS, RING_BITS, RING_DTYPE, TRUNC_SAFE_BITS, encode
-from protocol.shares import AShare
+from protocol.mpc.prg import PRG, fresh_key
+from protocol.mpc.ring import FRAC_BITS, RING_BITS, RING_DTYPE, TRUNC_SAFE_BITS, encode
+from protocol.mpc.shares import AShare
 
 if TYPE_CHECKING:
     from parties.gpt2 import GPT2Shape
-    from protocol.party import Party
+    from protocol.mpc.party import Party
 
 FORMAT = "privswarm-gpt2-shares"
 FORMAT_VERSION = 1
@@ -66,7 +66,7 @@ _PICKLE_CHECKPOINTS = ("pytorch_model.bin", "pytorch_model.bin.index.json", "mod
 _BUFFER_RE = re.compile(r"^transformer\.h\.\d+\.attn\.(bias|masked_bias)$")
 _FLOAT_DTYPES = {"F64", "F32", "F16", "BF16"}
 _GELU_NAMES = {"gelu", "gelu_new", "gelu_pytorch_tanh", "gelu_fast", "gelu_python", "gelu_accurate"}
-"""HF activation names that are GELU up to ~1e-3; the secure model computes GELU (`protocol.approx`)."""
+"""HF activation names that are GELU up to ~1e-3; the secure model computes GELU (`protocol.mpc.approx`)."""
 _HEX64 = re.compile(r"^[0-9a-f]{64}$")
 
 

@@ -16,9 +16,9 @@ import typer
 from command_model import DEFAULT_MODEL_DIR
 from command_model.cli import eval_command, train_app
 from privswarm import __version__
-from scenarios.bench_sim import bench_sim
-from scenarios.dataset_cli import app as dataset_app
-from scenarios.demo_cli import demo_command, report_command, scale_command
+from scenarios.dataset.cli import app as dataset_app
+from scenarios.demo.cli import demo_command, report_command, scale_command
+from scenarios.sim.bench import bench_sim
 
 app = typer.Typer(
     name="privswarm",
@@ -115,17 +115,17 @@ def bench_ops(
         json_path = Path("bench-results/ops.json" if parties is PartiesMode.inprocess
                          else "bench-results/ops-processes.json")
     if parties is PartiesMode.processes:
-        from protocol.bench_processes import run_ops_benchmark_processes
+        from protocol.bench.processes import run_ops_benchmark_processes
 
         json_path.parent.mkdir(parents=True, exist_ok=True)
         run_ops_benchmark_processes(json_path=json_path, quick=quick)
         return
     try:
-        from protocol.bench import run_ops_benchmark
+        from protocol.bench.ops import run_ops_benchmark
     except ModuleNotFoundError as exc:
-        if exc.name not in ("protocol.bench", "protocol"):
+        if exc.name not in ("protocol.bench.ops", "protocol"):
             raise
-        typer.echo("privswarm bench ops: the engine benchmark (protocol.bench) is not available yet", err=True)
+        typer.echo("privswarm bench ops: the engine benchmark (protocol.bench.ops) is not available yet", err=True)
         raise typer.Exit(code=1) from exc
     json_path.parent.mkdir(parents=True, exist_ok=True)
     run_ops_benchmark(json_path=json_path, quick=quick)
@@ -147,7 +147,7 @@ def bench_transport(
     ] = False,
 ) -> None:
     """Secure-multiplication latency and Zenoh (TLS/TCP) vs plain-socket throughput between party processes."""
-    from protocol.bench_transport import run_transport_benchmark
+    from protocol.bench.transport import run_transport_benchmark
 
     run_transport_benchmark(json_path=json_path, quick=quick)
 
@@ -168,7 +168,7 @@ def bench_gpt2(
     netem: Annotated[str | None, typer.Option("--netem", help="Network profile(s), comma-separated: lan (1 Gbit/s, "
                                               "0.5 ms), wan (100 Mbit/s, 20 ms), lossy (wan + 50 ms jitter, 1 % "
                                               "loss as retransmission stalls). Runs the compose topology in network "
-                                              "namespaces (protocol.netns; needs root) and times secure generation "
+                                              "namespaces (scenarios.testbed.netns; root) and times secure generation "
                                               "requests from a UAV client per profile.")] = None,
     repeats: Annotated[int, typer.Option("--repeats", min=1, help="With --netem: requests per profile.")] = 1,
     batch: Annotated[int, typer.Option("--batch", min=1, help="Prompts run as one batched forward per step (as "
@@ -178,8 +178,8 @@ def bench_gpt2(
     if netem is not None:
         if batch != 1:
             raise typer.BadParameter("--netem times single requests from one UAV client", param_hint="--batch")
-        from parties.bench_netem import run_netem_benchmark
-        from protocol.netns import NetnsUnavailable
+        from scenarios.testbed.bench_netem import run_netem_benchmark
+        from scenarios.testbed.netns import NetnsUnavailable
 
         if public_weights:
             raise typer.BadParameter("--netem serves weight shares through the daemons; no --public-weights",
@@ -192,10 +192,33 @@ def bench_gpt2(
             typer.echo(f"privswarm bench gpt2: {exc}", err=True)
             raise typer.Exit(code=2) from exc
         return
-    from parties.bench_gpt2 import run_gpt2_benchmark
+    from parties.bench.gpt2 import run_gpt2_benchmark
 
     run_gpt2_benchmark(config, prompt, new_tokens, parties, public_weights,
                        json_path or Path("bench-results/gpt2.json"), batch=batch)
+
+
+@bench_app.command("mission")
+def bench_mission(
+    profile: Annotated[str, typer.Option("--profile", help="Network profile: lan, wan or lossy "
+                                         "(scenarios.testbed.netns.PROFILES).")] = "wan",
+    uavs: Annotated[int, typer.Option("--uavs", min=1, help="How many of the compose uav-N services to start.")] = 2,
+    timeout: Annotated[float, typer.Option("--timeout", min=1.0, help="Seconds until every UAV's first flown "
+                                           "command.")] = 3600.0,
+    json_path: Annotated[Path | None, typer.Option("--json", help="Default: bench-results/netns-mission-PROFILE"
+                                                   ".json.", dir_okay=False)] = None,
+) -> None:
+    """One secure mission cycle across the compose topology in network namespaces (root), per profile."""
+    from scenarios.testbed.bench_mission import run
+    from scenarios.testbed.netns import PROFILES, NetnsUnavailable
+
+    if profile not in PROFILES:
+        raise typer.BadParameter(f"one of {', '.join(sorted(PROFILES))}", param_hint="--profile")
+    try:
+        run(profile, uavs, timeout, json_path or Path(f"bench-results/netns-mission-{profile}.json"))
+    except NetnsUnavailable as exc:
+        typer.echo(f"privswarm bench mission: {exc}", err=True)
+        raise typer.Exit(code=2) from exc
 
 
 def _parse_host_options(values: list[str]) -> dict[str, list[str]]:
@@ -222,13 +245,13 @@ def deploy_init(
                                                    metavar="ROLE=HOSTNAME")] = None,
 ) -> None:
     """Everything a deployment needs before its daemons start (docker compose's one-shot setup service)."""
+    from parties.deployment import DeploymentError, prepare_deployment
     from parties.weights import WeightError
-    from protocol.pki import PkiError
-    from scenarios.demo import DemoError, prepare_deployment
+    from protocol.pki.deployment import PkiError
 
     try:
         files = prepare_deployment(directory, uavs, model_dir, hosts=_parse_host_options(host or []))
-    except (PkiError, WeightError, DemoError) as exc:
+    except (PkiError, WeightError, DeploymentError) as exc:
         typer.echo(f"privswarm deploy init: {exc}", err=True)
         raise typer.Exit(code=1) from exc
     for name, path in files.items():
@@ -258,7 +281,7 @@ def check_party_command(
     timeout: Annotated[float, typer.Option("--timeout", min=0.1, help="Seconds per connection attempt.")] = 3.0,
 ) -> None:
     """Validate a party daemon's config and try mutual TLS to the two other parties."""
-    from protocol.check_config import check_party
+    from parties.config_check import check_party
 
     overrides = {"addresses": [a.strip() for a in addresses.split(",")] if addresses else None,
                  "keys_dir": str(keys_dir) if keys_dir else None}
@@ -273,7 +296,7 @@ def check_node_command(
     timeout: Annotated[float, typer.Option("--timeout", min=0.1, help="Seconds per connection attempt.")] = 3.0,
 ) -> None:
     """Validate a UAV node's config and files, and try mutual TLS to the three parties."""
-    from protocol.check_config import check_node
+    from uav_node.config_check import check_node
 
     _print_report(check_node(config, uav_id, timeout))
 
@@ -315,7 +338,7 @@ def keys_init(
     ] = False,
 ) -> None:
     """Create a deployment CA and a key + certificate for every party and UAV (prints paths, never keys)."""
-    from protocol.pki import PkiError, init_deployment
+    from protocol.pki.deployment import PkiError, init_deployment
 
     hosts = _parse_host_options(host or [])
     try:
@@ -326,7 +349,7 @@ def keys_init(
     typer.echo(f"deployment {keys.deployment_id}: {len(keys.roles)} roles ({', '.join(keys.roles)})")
     for path in keys.files():
         typer.echo(f"  wrote {path}")
-    from protocol.mavlink_keys import create_mavlink_keys  # MAVLink 2 signing keys, one per UAV
+    from protocol.pki.mavlink_keys import create_mavlink_keys  # MAVLink 2 signing keys, one per UAV
 
     for k in create_mavlink_keys(directory, uavs, overwrite=overwrite):
         typer.echo(f"  {'wrote' if k.created else 'kept'} {k.path}")

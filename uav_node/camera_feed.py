@@ -1,7 +1,7 @@
 """The node's camera feed: the latest frame of its own forward camera, and what it tells the captioner.
 
-The simulator publishes each UAV's frames on its own key (scenarios.camera_link); the feed subscribes to this
-UAV's key only, checks every message (scenarios.camera_link.decode_frame), keeps the newest good frame and counts
+The simulator publishes each UAV's frames on its own key (uav_node.links.camera_link); the feed subscribes to this
+UAV's key only, checks every message (uav_node.links.camera_link.decode_frame), keeps the newest good frame and counts
 the rest. The captioner's map can name a building the forward rangefinder hits, but not a mover: without the
 camera an unidentified hit is taken for a crossing aircraft (uav_node.captioner). With a fresh frame, the
 segmentation at the image centre (the ray is the optical axis) says whether it is a ground vehicle or an
@@ -11,7 +11,7 @@ A ground vehicle's detour is narrower than a crossing aircraft's, so a wrong lab
 The camera is therefore believed only when it sees the same thing as the rangefinder: the centre pixel and most
 of the patch round it show one mover class, the centre's depth matches the measured range (DEPTH_MATCH_M), and
 the frame is at most about one frame period old (CAMERA_MAX_AGE_S).  The link itself is not authenticated (see
-scenarios.camera_link): whoever controls the simulator's endpoint controls these labels.
+uav_node.links.camera_link): whoever controls the simulator's endpoint controls these labels.
 """
 
 from __future__ import annotations
@@ -22,11 +22,18 @@ import threading
 import time
 from collections.abc import Mapping
 
-from scenarios.camera import CameraFrame, SegClass, centre_class
-from scenarios.camera_link import CameraFrameError, camera_key, decode_frame, link_config
-from scenarios.mission_state import ObstacleKind
-from scenarios.mjcf import CAMERA_POS_FLU, RANGEFINDER_ORIGIN_FLU
 from uav_node.captioner import AHEAD_RAY
+from uav_node.language.mission_state import ObstacleKind
+from uav_node.links.camera_link import (
+    CameraFrame,
+    CameraFrameError,
+    SegClass,
+    camera_key,
+    centre_class,
+    decode_frame,
+    link_config,
+)
+from uav_node.world.frames import CAMERA_POS_FLU, RANGEFINDER_ORIGIN_FLU
 
 log = logging.getLogger(__name__)
 

@@ -1,7 +1,7 @@
 """Captioners: what a UAV tells the command model about its situation.
 
-The command model was trained on captions of `scenarios.mission_state.MissionState` rendered by
-`scenarios.captions`, and its labels are `scenarios.expert`'s decisions on those states.  So
+The command model was trained on captions of `uav_node.language.mission_state.MissionState` rendered by
+`uav_node.language.captions`, and its labels are `uav_node.language.expert`'s decisions on those states.  So
 the onboard captioner's job is to build the same MissionState from what the vehicle observes,
 and to render it the way the training captions were rendered.  Anything the captioner gets
 wrong or leaves out the model cannot recover, so the default captioner is deterministic
@@ -11,7 +11,7 @@ arithmetic on telemetry, the map and the mission plan.
 `Observation` (plus its camera frames, from its own feed) and return one caption; it must state
 at least the facts the mapping below lists whenever they are not nominal (the expert's
 docstring: a caption that leaves a factor out means it is nominal), in wording close to the
-training families, and fit the command model's context (`scenarios.captions.TOKEN_LIMIT`
+training families, and fit the command model's context (`uav_node.language.captions.TOKEN_LIMIT`
 tokens for caption plus command).
 
 Mapping Observation -> MissionState (`TelemetryCaptioner.state`):
@@ -27,7 +27,7 @@ Mapping Observation -> MissionState (`TelemetryCaptioner.state`):
   (values the expert copies into a command are never clipped: out of range raises).
 - formation: the plan's; formation_intact: every member whose position is known (this one and
   `others`) is within max(FORMATION_TOLERANCE_M, FORMATION_TOLERANCE_FRACTION * spacing) of its
-  slot, the slots laid out (uav_node.geometry) around the leader's position (UAV 0; when it is
+  slot, the slots laid out (uav_node.world.geometry) around the leader's position (UAV 0; when it is
   unknown, around the reference this UAV's own slot implies).
 - obstacle: what the forward rangefinder ("front") hit, with what the map or the mover
   tracker says it is (`RangeHit`): a building with its map height (rounded up to 0.1 m, so a
@@ -73,8 +73,10 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from scenarios import captions
-from scenarios.mission_state import (
+from uav_node.guard import formation_zone_crossed, zone_crossed
+from uav_node.language import captions
+from uav_node.language.commands import MAX_ALTITUDE_M, Side
+from uav_node.language.mission_state import (
     AT_HOME_TOLERANCE_M,
     CITY_SIZE_M,
     MIN_AIRBORNE_ALTITUDE_M,
@@ -85,13 +87,11 @@ from scenarios.mission_state import (
     ObstacleKind,
     Phase,
 )
-from scenarios.mission_state import NoFlyZone as ZoneFact
-from scenarios.mission_state import Obstacle as ObstacleFact
-from scenarios.scenario import Building, NoFlyZone
-from scenarios.scenario import Event as ScenarioEvent
-from uav_node import geometry as geo
-from uav_node.commands import MAX_ALTITUDE_M, Side
-from uav_node.guard import formation_zone_crossed, zone_crossed
+from uav_node.language.mission_state import NoFlyZone as ZoneFact
+from uav_node.language.mission_state import Obstacle as ObstacleFact
+from uav_node.world import geometry as geo
+from uav_node.world.scenario import Building, NoFlyZone
+from uav_node.world.scenario import Event as ScenarioEvent
 
 FORMATION_TOLERANCE_M = 2.0  # the guard's MIN_SEPARATION_M: farther off its slot a member may be in another's
 FORMATION_TOLERANCE_FRACTION = 0.25  # of the spacing: wide formations may drift proportionally more
@@ -102,8 +102,8 @@ MAX_OBSTACLE_DISTANCE_M = 200.0  # mission_state.MAX_DISTANCE_M: farther obstacl
 CAPTION_FAMILY = dataclasses.replace(captions.REPORT, typos=False)
 CAPTION_LEVEL = 1  # fewest distractor clauses (0 or 1)
 CAPTION_SEED = 0  # fixed: the same observation always gives the same caption
-RESOLUTION = 1  # decimals of every number in a caption (uav_node.commands.DECIMALS)
-# Rangefinder names as scenarios.rangefinder.RAY_NAMES has them, with their yaw offset from the nose
+RESOLUTION = 1  # decimals of every number in a caption (uav_node.language.commands.DECIMALS)
+# Rangefinder names as scenarios.sim.rangefinder.RAY_NAMES has them, with their yaw offset from the nose
 # (clockwise, degrees); not imported, so the captioner does not pull in MuJoCo.
 RAY_YAW_DEG = {"front": 0.0, "front_right": 45.0, "right": 90.0, "back_right": 135.0, "back": 180.0,
                "back_left": 225.0, "left": 270.0, "front_left": 315.0}
@@ -378,7 +378,7 @@ def observation_state(obs: Observation) -> MissionState:
 def identify_hits(position: Sequence[float], yaw_deg: float, distances: Mapping[str, float],
                   buildings: Sequence[Building] = (), movers: Sequence[tuple[str, Sequence[float]]] = ()
                   ) -> dict[str, RangeHit]:
-    """Rangefinder distances (scenarios.swarm_sim.DroneState.obstacle_distances) -> identified hits.
+    """Rangefinder distances (scenarios.sim.swarm_sim.DroneState.obstacle_distances) -> identified hits.
 
     A ray's hit point is matched to a building box of the map (within HIT_MATCH_M, below its
     roof) or else to the nearest tracked mover (kind value, NED position) within MOVER_MATCH_M.

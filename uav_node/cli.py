@@ -23,9 +23,10 @@ def run(
                                          dir_okay=False)],
 ) -> None:
     """Fly the scenario's mission for UAV N until the mission ends, a stop condition or SIGTERM / SIGINT."""
-    from scenarios.scenario import ScenarioError, load_scenario
+    from uav_node.config import ConfigError, load_config, missing_files
     from uav_node.mission import Mission
-    from uav_node.node import ConfigError, UavNode, install_signal_handlers, load_config, missing_files
+    from uav_node.node import UavNode, install_signal_handlers
+    from uav_node.world.scenario import ScenarioError, load_scenario
 
     try:
         cfg = load_config(config)

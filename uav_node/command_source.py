@@ -7,7 +7,7 @@ breakdown in milliseconds.
 - `SecureSource`: the deployment's command.  The caption is tokenized with the model's tokenizer
   (the UAV holds only the tokenizer files of the model directory, never the weights: the parties
   serve the model from their weight shares), the prompt ``caption + <|command|>`` is secret-shared
-  at the source as a one-hot and sent to the three party daemons (`uav_node.mpc_client.generate`,
+  at the source as a one-hot and sent to the three party daemons (`uav_node.links.mpc_client.generate`,
   Zenoh with mutual TLS), and only this UAV reconstructs the generated token ids, which it
   detokenizes.  Prompt truncation and the number of new tokens follow
   `command_model.generate.generate_commands` exactly, so the result is the MPC-aware plaintext
@@ -15,7 +15,7 @@ breakdown in milliseconds.
   end-of-text stop, as here) the command's length in tokens; see docs/security.md.
 - `PlaintextSource`: the same model run locally with the MPC-aware functions (development,
   baseline, and the reference the secure path must agree with).
-- `ExpertSource`: `scenarios.expert` on the captioner's MissionState (development, and the ground
+- `ExpertSource`: `uav_node.language.expert` on the captioner's MissionState (development, and the ground
   truth in metrics: the node records the expert's command beside any source's).
 
 Timings (`SourceResult.timings_ms`): ``tokenize``; ``share_wait`` (secure: the whole
@@ -24,21 +24,26 @@ parties' computation and the three result messages; the output reconstruction, t
 on at most 48 int64 ids, happens inside the call too); ``generate`` (plaintext: the local
 forward passes); ``reconstruct_detokenize`` (truncation at end-of-text and detokenization);
 ``decide`` (expert).
+
+`LinkMonitor`: the link quality to the parties that the captions state, as the share of the last LINK_WINDOW
+source calls that returned a command.
 """
 
 from __future__ import annotations
 
 import json
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
-from scenarios.mission_state import MissionState
+from uav_node.language.mission_state import MissionState
 
 MAX_COMMAND_TOKENS = 48  # command_model.generate.MAX_COMMAND_TOKENS (not imported: no torch for the expert)
 COMMAND_TOKEN = "<|command|>"  # command_model.tokenizer.COMMAND_TOKEN
 EOS_TOKEN = "<|endoftext|>"  # command_model.tokenizer.EOS_TOKEN
+LINK_WINDOW = 10  # link quality = share of the last LINK_WINDOW source calls that returned
 
 
 class SourceError(RuntimeError):
@@ -109,15 +114,15 @@ class SecureSource(_TokenizerMixin):
                  timeout_s: float = 600.0) -> None:
         from command_model.tokenizer import load_tokenizer
 
-        self.client = client  # a uav_node.mpc_client.MpcClient
+        self.client = client  # a uav_node.links.mpc_client.MpcClient
         self.tokenizer = load_tokenizer(Path(model_dir))
         self.vocab_size, self.n_positions = _model_shape(Path(model_dir), self.tokenizer, n_positions, vocab_size)
         self.eos_id = self.tokenizer.convert_tokens_to_ids(EOS_TOKEN)
         self.timeout_s = timeout_s
 
     def command(self, caption: str, state: MissionState | None = None) -> SourceResult:
-        from protocol.errors import ProtocolError
-        from uav_node.mpc_client import generate
+        from protocol.mpc.errors import ProtocolError
+        from uav_node.links.mpc_client import generate
 
         t0 = time.perf_counter()
         ids, truncated = self._prompt(caption)
@@ -174,13 +179,13 @@ class PlaintextSource(_TokenizerMixin):
 
 
 class ExpertSource:
-    """The rule-based expert (scenarios.expert) on the captioner's MissionState; the caption is not read."""
+    """The rule-based expert (uav_node.language.expert) on the captioner's MissionState; the caption is not read."""
 
     name = "expert"
 
     def command(self, caption: str, state: MissionState) -> SourceResult:
-        from scenarios.expert import expert_command
-        from uav_node.commands import render
+        from uav_node.language.commands import render
+        from uav_node.language.expert import expert_command
 
         t0 = time.perf_counter()
         text = render(expert_command(state))
@@ -188,3 +193,17 @@ class ExpertSource:
 
     def close(self) -> None:
         pass
+
+
+class LinkMonitor:
+    """Link quality to the parties as the captions state it: share of recent source calls that returned."""
+
+    def __init__(self, window: int = LINK_WINDOW) -> None:
+        self.outcomes: deque[bool] = deque(maxlen=window)
+
+    def record(self, ok: bool) -> None:
+        self.outcomes.append(ok)
+
+    @property
+    def pct(self) -> float:
+        return 100.0 if not self.outcomes else round(100.0 * sum(self.outcomes) / len(self.outcomes), 1)

@@ -7,7 +7,7 @@ returns either
 
 - a `Plan`: an action for the autopilot (goto the waypoints, take off, land, return to launch,
   hold, orbit, set the speed limit) with the NED waypoints and speeds it computed with
-  `uav_node.geometry` (formation slots, detour, reroute, orbit) and checked; or
+  `uav_node.world.geometry` (formation slots, detour, reroute, orbit) and checked; or
 - a `Refusal` with a `Reason`: the vehicle holds position, and `GuardStats` counts the reason.
 
 What is checked (docs/commands.md: the model decides, the vehicle does the geometry and the
@@ -40,7 +40,7 @@ no-fly zones.  A Reroute with a formation in force is flown by the formation as 
 member flies the reference point's path round the zones (translated by minus every member's
 slot offset) plus its own offset, to its slot around the target (`formation_zone_crossed` is the
 same judgement for the caption).  In flight the node keeps the right of way
-(`uav_node.node.YIELD_RADIUS_M`).
+(`uav_node.executor.YIELD_RADIUS_M`).
 """
 
 from __future__ import annotations
@@ -54,11 +54,11 @@ from enum import Enum
 
 import numpy as np
 
-from scenarios.expert import LOW_BATTERY_PCT
-from scenarios.mission_state import MIN_AIRBORNE_ALTITUDE_M
-from scenarios.scenario import Building, NoFlyZone, Scenario
-from uav_node import commands as c
-from uav_node import geometry as geo
+from uav_node.language import commands as c
+from uav_node.language.expert import LOW_BATTERY_PCT
+from uav_node.language.mission_state import MIN_AIRBORNE_ALTITUDE_M
+from uav_node.world import geometry as geo
+from uav_node.world.scenario import Building, NoFlyZone, Scenario
 
 MIN_SEPARATION_M = 2.0  # ~3 X2 airframes (0.62 m across the rotor tips, Menagerie's x2.xml) + position error
 GEOFENCE_MARGIN_M = 1.0  # the fence sits this far inside the map edge: ~1 m horizontal GNSS/EKF error
@@ -75,7 +75,7 @@ BUILDING_PLAN_MARGIN_M = 2.0  # paths round a building plan twice the check marg
 SAMPLE_STEP_M = 0.5  # path sample spacing; the keep-out margins hold to within half of it
 DEPTH_TOL_M = 0.05  # numerical slack on every limit, below the commands' 0.1 m resolution
 MIN_TRACK_SPEED_MS = 0.5  # below this the velocity does not say where the vehicle is going: use its yaw
-RETURN_RESERVE_PCT = LOW_BATTERY_PCT  # the expert's return-to-home threshold (scenarios/expert.py)
+RETURN_RESERVE_PCT = LOW_BATTERY_PCT  # the expert's return-to-home threshold (uav_node/language/expert.py)
 
 Vec3 = tuple[float, float, float]
 
@@ -130,7 +130,7 @@ class AirborneMixin:
 
 @dataclass(frozen=True)
 class VehicleState(AirborneMixin):
-    """This UAV as its telemetry gives it (scenarios.swarm_sim.DroneState carries the same facts)."""
+    """This UAV as its telemetry gives it (scenarios.sim.swarm_sim.DroneState carries the same facts)."""
 
     index: int  # member index in the swarm; 0 is the formation leader
     position: Vec3  # NED, m
@@ -142,7 +142,7 @@ class VehicleState(AirborneMixin):
 
     @classmethod
     def from_drone_state(cls, s: object) -> VehicleState:
-        """From a `scenarios.swarm_sim.DroneState` (duck-typed: no MuJoCo import here)."""
+        """From a `scenarios.sim.swarm_sim.DroneState` (duck-typed: no MuJoCo import here)."""
         return cls(index=s.index, position=tuple(s.position), velocity=tuple(s.velocity), battery_pct=s.battery_pct,
                    home=tuple(s.home), yaw_deg=math.degrees(s.euler[2]) % 360.0, landed=bool(s.landed))
 
@@ -259,7 +259,7 @@ def traffic_lanes(scenario: Scenario) -> tuple[TrafficLane, ...]:
     """The scenario's ground traffic (moving obstacles that come down to a landed UAV's height) as lanes whose
     clearance is the vehicle's half-length plus the pads' clearance (scenario.PAD_CLEARANCE_M): the same rule
     the scenario applies to the home pads, so a UAV lands only where nothing drives over it."""
-    from scenarios.scenario import PAD_CLEARANCE_M, PAD_LOW_M
+    from uav_node.world.scenario import PAD_CLEARANCE_M, PAD_LOW_M
 
     lanes = []
     for o in scenario.dynamic_obstacles:
@@ -306,7 +306,7 @@ class Plan:
     # A leg every member of the formation flies the same way (a Move ... maintain formation spacing, a formation
     # reroute), each from and to its own slot: the planned distance from this member's slot to each other
     # member's, (uav, metres).  The node's right of way stops for such a member only well inside it
-    # (uav_node.node.FORMATION_YIELD_FRACTION).
+    # (uav_node.executor.FORMATION_YIELD_FRACTION).
     formation_gaps: tuple[tuple[int, float], ...] = ()
     approved: bool = True
 

@@ -10,7 +10,7 @@ Mission steps, from the scenario: a formation step first when the mission flies 
 after each waypoint the scenario's `mission.formation_changes` names (the swarm re-forms into the
 new formation there; `Mission.formation` is the formation of the last formation step reached).  A waypoint inside the
 scenario's survey area is a survey point: the UAV holds there for `survey_dwell_s` before the step
-counts as done.  Phases (`scenarios.mission_state.Phase`):
+counts as done.  Phases (`uav_node.language.mission_state.Phase`):
 
     on_ground --take-off done--> formation_change --formed--> transit --arrived--> [survey --held-->]
         transit ... --last step done--> returning --over home--> at_home --landed--> (ended)
@@ -19,13 +19,13 @@ counts as done.  Phases (`scenarios.mission_state.Phase`):
   or the take-off command completed (whichever the node sees first).
 - formation_change is done when a SetFormation this UAV flew has completed (its slot reached) and
   the formation is intact (every known member within the captioner's tolerance of its slot, the
-  slots laid out by `uav_node.geometry` around the leader, `captioner.formation_intact`).
+  slots laid out by `uav_node.world.geometry` around the leader, `captioner.formation_intact`).
 - transit is done when a MoveTo (or a Reroute) to the step's waypoint has completed: the vehicle
   reached the end of the guard's plan (its formation slot around the waypoint when it keeps
   formation) within the executor's tolerance.  At a survey point the phase becomes survey.
 - survey is done when a Hold flown in the survey phase has lasted its duration.
 - The swarm moves on together: a UAV leaves step k only when every peer heard from (its beacon,
-  `uav_node.swarm_link`, not older than STALE_S) that is still stepping through the mission (on
+  `uav_node.links.swarm_link`, not older than STALE_S) that is still stepping through the mission (on
   its pad before take-off, or flying it: not going home, not ended) has completed step k too; a
   silent peer is not waited for.  The formation is judged on the members flying the mission only
   (the Observation's `others`); the guard gets every known position, for separation.  While a UAV
@@ -60,15 +60,15 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from scenarios.mission_state import AT_HOME_TOLERANCE_M, Phase
-from scenarios.mission_state import Event as EventFact
-from scenarios.scenario import Event as ScenarioEvent
-from scenarios.scenario import EventKind as ScenarioEventKind
-from scenarios.scenario import Scenario
 from uav_node import captioner as cap
-from uav_node import commands as c
-from uav_node import geometry as geo
 from uav_node.guard import AirborneMixin
+from uav_node.language import commands as c
+from uav_node.language.mission_state import AT_HOME_TOLERANCE_M, Phase
+from uav_node.language.mission_state import Event as EventFact
+from uav_node.world import geometry as geo
+from uav_node.world.scenario import Event as ScenarioEvent
+from uav_node.world.scenario import EventKind as ScenarioEventKind
+from uav_node.world.scenario import Scenario
 
 TAKEOFF_TOLERANCE_M = 0.5  # take-off done within this of the mission altitude (the sim's is 0.3 m)
 AT_HOME_RADIUS_M = 0.8  # inside the captioner's AT_HOME_TOLERANCE_M after its 0.1 m rounding
@@ -81,14 +81,14 @@ GROUND_RETURN_M = 0.5  # a ray whose hit point (with the vehicle's roll and pitc
 # ... give or take the attitude's error at the range's instant: ATTITUDE (10 Hz) and DISTANCE_SENSOR (5 Hz) are not
 # sampled together, and an X2 accelerating to cruise pitches by ~25 degrees within half a second.
 ATTITUDE_ERROR_DEG = 5.0
-# MAV_SENSOR_ORIENTATION of the DISTANCE_SENSOR messages -> the captioner's ray names (scenarios.rangefinder).
+# MAV_SENSOR_ORIENTATION of the DISTANCE_SENSOR messages -> the captioner's ray names (scenarios.sim.rangefinder).
 ORIENTATION_RAYS = {0: "front", 1: "front_right", 2: "right", 3: "back_right", 4: "back", 5: "back_left",
                     6: "left", 7: "front_left", 25: "down"}
 MAV_LANDED_STATE_ON_GROUND = 1
 # The forward ray's hit is an obstacle on the path only when the UAV has a level leg to fly towards it: its next
 # point (waypoint slot, task, home) is farther than LEG_MIN_M away, within AHEAD_CONE_DEG of the nose (the rays
 # are 45 degrees apart: a leg between the front and a front-side ray still counts) and beyond the hit.
-LEG_MIN_M = 1.0  # uav_node.node.ARRIVE_TOLERANCE_M: closer than this the UAV is at its point, not flying a leg
+LEG_MIN_M = 1.0  # uav_node.executor.ARRIVE_TOLERANCE_M: closer than this the UAV is at its point, not flying a leg
 AHEAD_CONE_DEG = 45.0
 FLYING_THE_MISSION = ("formation_change", "transit", "survey")  # members the formation is judged on
 STEPPING = ("on_ground", *FLYING_THE_MISSION)  # members the swarm waits for at a step (not going home, not ended)
@@ -114,7 +114,7 @@ class VehicleSnapshot(AirborneMixin):
 
     @classmethod
     def from_telemetry(cls, tel: object, t: float) -> VehicleSnapshot:
-        """From a `uav_node.mavlink_client.Telemetry` that has a position (duck-typed)."""
+        """From a `uav_node.links.mavlink_client.Telemetry` that has a position (duck-typed)."""
         roll, pitch, yaw = (0.0, 0.0, 0.0) if tel.attitude is None else (math.degrees(a) for a in tel.attitude)
         yaw %= 360.0
         landed = (not tel.armed) or tel.landed_state == MAV_LANDED_STATE_ON_GROUND
@@ -359,7 +359,7 @@ class Mission:
         return []
 
     def command_completed(self, cmd: c._Command) -> list[str]:
-        """A flown command reached its end (see uav_node.node.Executor for when each kind is complete)."""
+        """A flown command reached its end (see uav_node.executor.Executor for when each kind is complete)."""
         out: list[str] = []
         step = self.current_step
         if isinstance(cmd, c.TakeOff) and self.phase is Phase.ON_GROUND and not self.ended:

@@ -26,13 +26,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 POSITION_GAIN_PER_S = 0.95
-"""The autopilot's horizontal position gain (PX4 MPC_XY_P default, and scenarios.autopilot.Gains.pos_xy):
+"""The autopilot's horizontal position gain (PX4 MPC_XY_P default, and scenarios.sim.autopilot.Gains.pos_xy):
 it flies towards a position setpoint at gain x distance, so a setpoint `speed / gain` ahead keeps it at
 `speed`."""
 DEFAULT_SPEED_MS = 5.0  # a plan without a speed: the autopilot's cruise speed (PX4 MPC_XY_CRUISE)
 ACCELERATION_MS2 = 2.0
 """The reference starts from rest at this acceleration up to the plan's speed, below the autopilot's
-horizontal limit (PX4 MPC_ACC_HOR 3 m/s^2, scenarios.autopilot.Limits.max_acc_xy): a reference that starts at
+horizontal limit (PX4 MPC_ACC_HOR 3 m/s^2, scenarios.sim.autopilot.Limits.max_acc_xy): a reference that starts at
 full speed leaves every member ~4 m behind it, and a member ticked rarely catches up slower than the others."""
 CATCH_UP = 1.25
 """The speed limit streamed with the setpoint, as a multiple of the plan's speed: a member that fell
