@@ -386,21 +386,28 @@ def nfz_metrics(samples: list[dict]) -> dict:
 
 
 def _plaintext_check(records: list[dict], model_dir: Path | None) -> dict:
-    """Re-run the plaintext (MPC-aware) model on every secure cycle's caption: agreement and its latency."""
+    """Re-run the plaintext (MPC-aware) model on every secure cycle's caption: agreement and its latency.
+
+    Greedy decoding is deterministic, so each distinct caption is run once (a UAV holding a leg captions the same
+    text for many cycles); every cycle still counts, and the latency is over the distinct runs."""
     from command_model import DEFAULT_MODEL_DIR
     from uav_node.command_source import PlaintextSource
 
     source = PlaintextSource(Path(model_dir or DEFAULT_MODEL_DIR))
     same, total, latency, agree_expert = 0, 0, [], 0
+    answers: dict[str, object] = {}
     for r in records:
         if r.get("type") != "cycle" or "caption" not in r or r.get("command") is None:
             continue
-        res = source.command(r["caption"])
+        res = answers.get(r["caption"])
+        if res is None:
+            res = answers[r["caption"]] = source.command(r["caption"])
+            latency.append(sum(res.timings_ms.values()))
         total += 1
         same += res.text == r["command"]
         agree_expert += res.text == r.get("expert")
-        latency.append(sum(res.timings_ms.values()))
-    return {"cycles": total, "same_command": same, "agreement": round(same / total, 4) if total else None,
+    return {"cycles": total, "distinct_captions": len(answers), "same_command": same,
+            "agreement": round(same / total, 4) if total else None,
             "plaintext_agrees_with_expert": round(agree_expert / total, 4) if total else None,
             "plaintext_generate_ms": _summary(latency)}
 
