@@ -19,9 +19,23 @@ import torch  # noqa: E402
 torch.set_num_threads(1)
 
 
+TEST_FOLDERS = ("protocol", "parties", "uav_node", "command_model", "scenarios", "scripts", "system")
+"""Each folder's tests carry its name as a marker: `pytest -m protocol`, or `pytest -m "not system"` for everything
+but the tests across real processes."""
+
+
 def pytest_configure(config: pytest.Config) -> None:
     # Also declared in pyproject.toml; repeated so the tests do not depend on it.
     config.addinivalue_line("markers", "slow: long statistical tests")
+    for folder in TEST_FOLDERS:
+        config.addinivalue_line("markers", f"{folder}: the tests in tests/{folder}/")
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    for item in items:
+        parts = item.path.relative_to(config.rootpath).parts
+        if len(parts) > 2 and parts[0] == "tests" and parts[1] in TEST_FOLDERS:
+            item.add_marker(parts[1])
 
 
 @pytest.hookimpl(hookwrapper=True)

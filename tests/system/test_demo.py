@@ -22,25 +22,10 @@ import pytest
 from scenarios.demo.metrics import formation_metrics, nfz_metrics, obstacle_metrics, read_jsonl, trajectory_metrics
 from scenarios.demo.run import UAV_NODE_NICE
 from tests.harness.daemons import script
+from tests.system.conftest import alive, child_env
 from uav_node.world.scenario import load_scenario
 
 DEMO_TIMEOUT_S = 900
-
-
-def _env() -> dict[str, str]:
-    return dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    # a zombie still answers kill(0); it is not running
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().split(") ", 1)[1][0] != "Z"
-    except (OSError, IndexError):
-        return False
 
 
 def test_readme_command_with_a_relative_report_writes_every_served_cycle(tmp_path):
@@ -50,7 +35,7 @@ def test_readme_command_with_a_relative_report_writes_every_served_cycle(tmp_pat
     cwd = tmp_path / "elsewhere"
     cwd.mkdir()
     proc = subprocess.run([script("privswarm"), "demo", "--scenario", "urban-2", "--max-cycles", "3",
-                           "--report", "demo-report", "--no-progress"], capture_output=True, text=True, env=_env(),
+                           "--report", "demo-report", "--no-progress"], capture_output=True, text=True, env=child_env(),
                           timeout=DEMO_TIMEOUT_S, cwd=cwd)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     report = cwd / "demo-report"
@@ -71,7 +56,7 @@ def test_readme_command_with_a_relative_report_writes_every_served_cycle(tmp_pat
     procs = m["run"]["processes"]
     assert set(procs) == {"operator-station-0", "operator-station-1", "compute-server", "swarm-sim", "uav-0",
                           "uav-1"}
-    assert not [n for n, p in procs.items() if _alive(p["pid"])]
+    assert not [n for n, p in procs.items() if alive(p["pid"])]
     assert all(p["cpu_s"] > 0 and p["peak_rss_mb"] > 10 for p in procs.values()), procs
     assert {n: p["nice"] for n, p in procs.items()} == {n: UAV_NODE_NICE if n.startswith("uav-") else 0
                                                           for n in procs}
@@ -144,13 +129,13 @@ def test_readme_command_with_a_relative_report_writes_every_served_cycle(tmp_pat
     moved = tmp_path / "moved-report"
     shutil.copytree(report, moved)
     rebuilt = subprocess.run([script("privswarm"), "report", "moved-report", "--no-plaintext-check"],
-                             capture_output=True, text=True, env=_env(), timeout=300, cwd=tmp_path)
+                             capture_output=True, text=True, env=child_env(), timeout=300, cwd=tmp_path)
     assert rebuilt.returncode == 0, rebuilt.stdout[-2000:] + rebuilt.stderr[-2000:]
     assert json.loads((moved / "metrics.json").read_text())["missions"][0]["cycles"] == 6
     for f in (moved / "mission" / "uav-logs").glob("*.jsonl"):
         f.unlink()
     empty = subprocess.run([script("privswarm"), "report", str(moved), "--no-plaintext-check"],
-                           capture_output=True, text=True, env=_env(), timeout=300, cwd=tmp_path)
+                           capture_output=True, text=True, env=child_env(), timeout=300, cwd=tmp_path)
     assert empty.returncode == 1, empty.stdout[-2000:] + empty.stderr[-2000:]
     assert f"no node's records could be read: looked for uav-N.jsonl in {moved / 'mission' / 'uav-logs'}" in \
         empty.stderr, empty.stderr
@@ -161,7 +146,7 @@ def test_killing_a_party_ends_the_demo_with_a_clear_message_and_no_orphans(tmp_p
     report = tmp_path / "report"
     demo = subprocess.Popen([script("privswarm"), "demo", "--scenario", "urban-2", "--max-cycles", "50",
                              "--report", str(report), "--no-progress", "--no-plaintext-check"],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=_env(), cwd=tmp_path)
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=child_env(), cwd=tmp_path)
     try:
         pid_file = report / "mission" / "processes.json"
         deadline = time.monotonic() + 180
@@ -182,9 +167,9 @@ def test_killing_a_party_ends_the_demo_with_a_clear_message_and_no_orphans(tmp_p
     assert demo.returncode == 1, out
     assert "compute-server died (killed by SIGKILL); stopping the demo" in out, out
     deadline = time.monotonic() + 10
-    while [n for n, e in table.items() if _alive(e["pid"])] and time.monotonic() < deadline:
+    while [n for n, e in table.items() if alive(e["pid"])] and time.monotonic() < deadline:
         time.sleep(0.2)
-    assert not [n for n, e in table.items() if _alive(e["pid"])], "orphaned processes"
+    assert not [n for n, e in table.items() if alive(e["pid"])], "orphaned processes"
     run = json.loads((report / "mission" / "run.json").read_text())
     assert run["ended"] == "failed" and run["processes"]["compute-server"]["exit"] == "killed by SIGKILL"
     assert (report / "report.md").exists()  # what was flown before the failure is still reported
@@ -318,7 +303,7 @@ def test_ctrl_c_stops_every_process_and_still_reports(tmp_path):
     report = tmp_path / "report"
     demo = subprocess.Popen([script("privswarm"), "demo", "--scenario", "urban-2", "--source", "expert",
                              "--report", str(report), "--no-progress"],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=_env(), cwd=tmp_path)
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=child_env(), cwd=tmp_path)
     try:
         records = report / "mission" / "uav-logs" / "uav-1.jsonl"
         deadline = time.monotonic() + 120
@@ -335,14 +320,14 @@ def test_ctrl_c_stops_every_process_and_still_reports(tmp_path):
             demo.wait()
     assert demo.returncode == 1 and "interrupted (Ctrl-C or SIGTERM): stopping every process" in out, out
     assert set(table) == {"swarm-sim", "uav-0", "uav-1"}
-    assert not [n for n, e in table.items() if _alive(e["pid"])], "orphaned processes"
+    assert not [n for n, e in table.items() if alive(e["pid"])], "orphaned processes"
     assert (report / "report.md").exists() and json.loads((report / "metrics.json").read_text())["missions"]
 
 
 def test_scale_flies_each_size_and_plots_the_figures(tmp_path):
     report = tmp_path / "scale"
     done = subprocess.run([script("privswarm"), "scale", "--sizes", "2,3", "--source", "expert", "--max-cycles", "2",
-                           "--report", str(report), "--no-progress"], capture_output=True, text=True, env=_env(),
+                           "--report", str(report), "--no-progress"], capture_output=True, text=True, env=child_env(),
                           timeout=600, cwd=tmp_path)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     rows = json.loads((report / "scaling.json").read_text())
