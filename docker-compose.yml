@@ -3,13 +3,14 @@
 #
 #   setup                one-shot: `privswarm deploy init /deploy --uavs 4`: the deployment CA, a key and
 #                        certificate per party and UAV (CN = the role = the service name, which is in each
-#                        certificate's SubjectAltName), the MAVLink signing keys, the shipped model's weight
+#                        certificate's SubjectAltName), the MAVLink signing keys and the UAVs' swarm beacon
+#                        key (keys/swarm/swarm.key), the shipped model's weight
 #                        shares, and the UAVs' tokenizer-only model directory, into the `deploy` volume
 #   operator-station-0/1 MPC parties 0 and 1 (`operator-station run --index 0|1`), Zenoh peer on 7447/tcp (TLS)
 #   compute-server       MPC party 2 (`compute-server run`), Zenoh peer on 7447/tcp (TLS)
 #   swarm-sim            the MuJoCo world (`swarm-sim run --idle`), MAVLink 2 (signed) for UAV i on 14580+i/udp
 #   uav-0 .. uav-3       `uav-node run --uav-id i`: caption, share at the source, reconstruct, guard, MAVLink;
-#                        swarm beacons (signed) on 15580/udp
+#                        swarm beacons (signed, encrypted with keys/swarm/swarm.key) on 15580/udp
 #
 # Volumes: `deploy` (written once by setup, read-only for everyone else; on separate hosts give each node only
 # its own role's files plus ca.pem, see docs/deployment.md) and `data` (the simulator's trace, the nodes' logs).

@@ -23,12 +23,14 @@ def prepare_deployment(work: Path, n_uavs: int, model_dir: Path,
     from parties.weights import share_model
     from protocol.pki.deployment import init_deployment
     from protocol.pki.mavlink_keys import create_mavlink_keys
+    from protocol.pki.swarm_key import create_swarm_key
 
     work, model_dir = Path(work).resolve(), Path(model_dir).resolve()
     keys = work / "keys"
     if not (keys / "ca.pem").exists():
         init_deployment(keys, n_uavs, hosts=hosts)
         create_mavlink_keys(keys, n_uavs)
+    create_swarm_key(keys)  # kept if present: a deployment made before the beacons were encrypted gets one
     missing = [i for i in range(n_uavs) if not (keys / f"uav-{i}" / "cert.pem").exists()
                or not (keys / "mavlink" / f"uav-{i}.key").exists()]
     if missing:

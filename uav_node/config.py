@@ -72,7 +72,7 @@ class SwarmSettings(_Cfg):
     base_port: Port = 15580  # UAV j's node listens on host:base_port + j
     peers: dict[int, str] | None = None  # explicit "host:port" per UAV index (default: host:base_port + j)
     bind: str | None = None  # this node's "host:port" (default: its entry)
-    insecure: bool = False  # unsigned beacons; tests only
+    insecure: bool = False  # unsigned, unencrypted beacons; tests only
     rate_hz: Annotated[float, Field(gt=0, le=50)] = 4.0
 
     def address(self, uav: int) -> tuple[str, int]:
@@ -98,7 +98,7 @@ class NodeConfig(_Cfg):
     """`uav-node run --config FILE`: a JSON object with these fields (relative paths: from the file's folder)."""
 
     scenario: str  # a shipped scenario name (urban-2 ...) or a YAML / JSON file
-    key_dir: Path  # the deployment key directory (privswarm keys init): mavlink/uav-N.key, uav-N/, ca.pem
+    key_dir: Path  # the deployment key directory (privswarm keys init): mavlink/uav-N.key, uav-N/, ca.pem, swarm/
     source: Literal["secure", "plaintext", "expert"]
     model_dir: Path = DEFAULT_MODEL_DIR  # secure: only its tokenizer files (and config.json) are read
     model_positions: Annotated[int, Field(ge=8)] | None = None  # secure, when model_dir has no config.json
@@ -178,6 +178,8 @@ def missing_files(cfg: NodeConfig, uav: int) -> list[str]:
     if (cfg.swarm.enabled and not cfg.swarm.insecure) or (cfg.source == "secure" and not cfg.parties.insecure):
         need += [(kd / "ca.pem", "deployment CA certificate"), (kd / role / "cert.pem", f"{role} certificate"),
                  (kd / role / "key.pem", f"{role} private key")]
+    if cfg.swarm.enabled and not cfg.swarm.insecure:
+        need.append((kd / "swarm" / "swarm.key", "swarm beacon key (privswarm keys init)"))
     if cfg.source in ("secure", "plaintext"):
         need.append((Path(cfg.model_dir) / "tokenizer.json", "the command model's tokenizer"))
     if cfg.source == "plaintext":

@@ -4,6 +4,8 @@ Layout (``privswarm keys init DIR`` writes it after the PKI; for a key directory
 ``python -m protocol.pki.mavlink_keys DIR --uavs N`` adds the missing files)::
 
     DIR/mavlink/uav-0.key ... DIR/mavlink/uav-<N-1>.key      mode 0600
+    DIR/swarm/swarm.key                                      mode 0600 (the swarm beacons' key,
+                                                             `protocol.pki.swarm_key`; UAV nodes only)
 
 Each file holds one line: a random passphrase of 43 URL-safe base64 characters (256 bits from
 `secrets`).  The MAVLink secret key -- the 32 bytes the signature is computed with -- is the
@@ -30,6 +32,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from protocol.pki.deployment import write_private_file
+from protocol.pki.swarm_key import create_swarm_key
 
 MAVLINK_KEY_DIR = "mavlink"
 KEY_BYTES = 32  # MAVLink 2 signing secret length
@@ -59,10 +62,13 @@ def key_from_passphrase(passphrase: str) -> bytes:
     return hashlib.sha256(passphrase.encode("ascii")).digest()
 
 
-def create_mavlink_keys(key_dir: Path | str, uav_count: int, *, overwrite: bool = False) -> list[KeyFile]:
-    """Write a fresh key file for each of UAVs 0 .. uav_count-1 (mode 0600, atomic).
+def create_mavlink_keys(key_dir: Path | str, uav_count: int, *, overwrite: bool = False,
+                        swarm_key: bool = True) -> list[KeyFile]:
+    """Write a fresh key file for each of UAVs 0 .. uav_count-1 (mode 0600, atomic), and the swarm key.
 
-    An existing file is kept unless `overwrite` (its vehicle and companion may already hold it).
+    An existing file is kept unless `overwrite` (its vehicle and companion may already hold it).  With
+    `swarm_key` (and at least one UAV) the swarm beacons' key is created too (`protocol.pki.swarm_key`,
+    same rule for an existing file); it is not in the list returned.
     """
     if isinstance(uav_count, bool) or not isinstance(uav_count, int) or uav_count < 0:
         raise MavlinkKeyError(f"uav_count must be a non-negative integer, got {uav_count!r}")
@@ -76,6 +82,8 @@ def create_mavlink_keys(key_dir: Path | str, uav_count: int, *, overwrite: bool 
         out.append(KeyFile(i, path, True))
     if uav_count:
         os.chmod(Path(key_dir) / MAVLINK_KEY_DIR, 0o700)
+        if swarm_key:
+            create_swarm_key(key_dir, overwrite=overwrite)
     return out
 
 
@@ -106,8 +114,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--uavs", type=int, default=4, help="number of UAVs (uav-0 .. uav-<N-1>)")
     parser.add_argument("--overwrite", action="store_true", help="replace existing key files")
     args = parser.parse_args(argv)
-    for k in create_mavlink_keys(args.key_dir, args.uavs, overwrite=args.overwrite):
+    for k in create_mavlink_keys(args.key_dir, args.uavs, overwrite=args.overwrite, swarm_key=False):
         print(f"  {'wrote' if k.created else 'kept '} {k.path}")
+    if args.uavs:
+        s = create_swarm_key(args.key_dir, overwrite=args.overwrite)
+        print(f"  {'wrote' if s.created else 'kept '} {s.path}")
     return 0
 
 

@@ -97,7 +97,7 @@ def run(
             from protocol.pki.mavlink_keys import create_mavlink_keys
 
             run_keys = Path(tempfile.mkdtemp(prefix="swarm-sim-keys-"))  # mode 0700, removed at exit
-            create_mavlink_keys(run_keys, sim.n)
+            create_mavlink_keys(run_keys, sim.n, swarm_key=False)  # vehicles never hold the swarm key
             keys_dir = run_keys
             typer.echo(f"MAVLink: no --keys-dir, signing with new keys for this run in {run_keys} (removed at exit)")
         try:

@@ -285,8 +285,10 @@ def test_every_shipped_swarm_can_form_up_at_home_and_be_captioned(name):
 
 def test_swarm_beacons_are_signed_checked_and_not_replayable(tmp_path):
     from protocol.pki.deployment import init_deployment
+    from protocol.pki.swarm_key import create_swarm_key
 
     keys = init_deployment(tmp_path / "keys", 3).directory
+    create_swarm_key(keys)
     links = [SwarmLink(i, 3, ("127.0.0.1", 0), {}, lambda i=i: {"pos": (i, 2.0, -8.0), "vel": (0, 0, 0),
                                                                  "landed": False, "phase": "transit", "reached": i},
                        key_dir=keys) for i in range(3)]
@@ -300,18 +302,19 @@ def test_swarm_beacons_are_signed_checked_and_not_replayable(tmp_path):
         states = links[2].peer_states()
         assert sorted(states) == [0, 1] and states[1].position == (1.0, 2.0, -8.0) and states[1].reached == 1
         rx = links[2]
-        body = {"v": 1, "uav": 0, "n": 10**9, "t": time.time(), "pos": [9, 9, -9], "vel": [0, 0, 0],
+        n0 = time.time_ns() // 1000 + 10**7  # sequences are microsecond-clock based: ahead of the live beacons
+        body = {"v": 1, "uav": 0, "n": n0, "t": time.time(), "pos": [9, 9, -9], "vel": [0, 0, 0],
                 "landed": False, "phase": "transit", "reached": 5}
-        good = encode_beacon(body, links[0]._signer)
+        good = encode_beacon(body, links[0]._signer, links[0]._aead)
         assert rx.receive(good) is not None
         assert rx.receive(good) is None and rx.counters.replayed >= 1
-        tampered = bytearray(encode_beacon(dict(body, n=10**9 + 1), links[0]._signer))
+        tampered = bytearray(encode_beacon(dict(body, n=n0 + 1), links[0]._signer, links[0]._aead))
         tampered[20] ^= 1
-        assert rx.receive(bytes(tampered)) is None and rx.counters.bad_signature + rx.counters.malformed >= 1
-        forged = encode_beacon(dict(body, n=10**9 + 2), links[1]._signer)  # uav-1's certificate claiming uav 0
+        assert rx.receive(bytes(tampered)) is None and rx.counters.undecryptable == 1
+        forged = encode_beacon(dict(body, n=n0 + 2), links[1]._signer, links[1]._aead)  # uav-1 claiming uav 0
         assert rx.receive(forged) is None and rx.counters.bad_certificate == 1
-        assert rx.receive(encode_beacon(dict(body, n=10**9 + 3), None)) is None and rx.counters.unsigned == 1
-        old = encode_beacon(dict(body, n=10**9 + 4, t=time.time() - 60), links[0]._signer)
+        assert rx.receive(encode_beacon(dict(body, n=n0 + 3), None)) is None and rx.counters.unsigned == 1
+        old = encode_beacon(dict(body, n=n0 + 4, t=time.time() - 60), links[0]._signer, links[0]._aead)
         assert rx.receive(old) is None and rx.counters.stale == 1
         assert rx.receive(b"junk") is None and rx.counters.malformed >= 1
     finally:

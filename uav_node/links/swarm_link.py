@@ -1,4 +1,4 @@
-"""Swarm position sharing: each UAV node beacons its own state to the other nodes over UDP, signed.
+"""Swarm position sharing: each UAV node beacons its own state to the other nodes over UDP, signed and encrypted.
 
 Why not the other options.  The parties' Zenoh routers deny every key a UAV has no business on
 (`protocol.net.zenoh_acl`: a UAV may publish only its own requests), so positions cannot ride on
@@ -7,24 +7,50 @@ vehicles' MAVLink would need their signing keys, which would let any UAV command
 the swarm gets its own tiny link: UAV i sends a beacon to every peer a few times a second
 (`rate_hz`), from and to ``host:base_port + i`` by default (the MAVLink port scheme, shifted).
 
-A beacon is one datagram::
+A beacon is one datagram, encrypted and authenticated with the mission's swarm key (ChaCha20-Poly1305,
+`protocol.pki.swarm_key`: ``KEYS/swarm/swarm.key``, shared by the UAV nodes only), so that a radio
+eavesdropper learns nothing of what the MPC hides from the parties (positions, phases)::
 
-    MAGIC (4) | u16 body length | body (compact JSON) | u16 cert length | certificate (DER) | signature
+    MAGIC "PSE1" (4) | nonce (12) | ChaCha20-Poly1305(swarm key, nonce, aad=MAGIC) of
+        u16 body length | body (compact JSON) | u16 cert length | certificate (DER) |
+        u16 signature length | signature | zero padding
 
 The body is ``{"v": 1, "uav": i, "n": sequence, "t": sender wall clock, "pos": [x, y, z],
 "vel": [vx, vy, vz], "landed": bool, "phase": str, "reached": int}`` (NED metres; `reached` is
 how many mission steps the sender has completed, see `uav_node.mission`).  The signature is
-ECDSA-SHA256 over everything before it, with the sender's deployment key (``KEYS/uav-<i>/key.pem``,
-the same P-256 key its TLS certificate certifies); the certificate travels in the beacon, so a
-node needs only its own key directory entry and ``ca.pem``.  A receiver accepts a beacon when
-the certificate chains to the deployment CA with CN ``uav-<i>`` for the body's ``uav`` (checked
-once per certificate, `protocol.pki.deployment.verify_role_certificate`), the signature verifies, the
-sender's clock is within MAX_CLOCK_SKEW_S of ours and (t, n) is newer than the last accepted
-beacon of that UAV (no replay).  A peer not heard for STALE_S is unknown again.
+ECDSA-SHA256 over MAGIC and the plaintext up to the certificate's end, with the sender's deployment key
+(``KEYS/uav-<i>/key.pem``, the same P-256 key its TLS certificate certifies); the certificate travels
+inside the ciphertext, so a node needs only its own key directory entry, ``ca.pem`` and the swarm key.
+In clear are only the magic, the nonce and the length (and, on the wire, the UDP addresses, which tell
+who sends to whom anyway, but nothing of what).  The padding fills the plaintext up to a length that
+depends on the certificate only (BODY_BUDGET bytes for the body, MAX_SIGNATURE for the signature,
+rounded up to PAD_TO), so a sender's beacons all have one length whatever its phase or position says.
+The signature stays because the swarm key is shared: the AEAD tag proves only that some member of the
+swarm wrote the beacon, the signature that UAV i did (a captured airframe cannot speak for its
+neighbours).
 
-`insecure=True` sends and accepts unsigned beacons (MAGIC ``PSU1``), for development without a
-PKI; a signed node never accepts an unsigned beacon.  Counters (`counters`) record what was
-dropped and why; nothing is ever raised from the receive path.
+Nonces: 96 random bits from the OS (``os.urandom``) per beacon, sent beside the ciphertext.  They do
+not depend on the sequence, the clock or a node's restarts; under one key the chance of any repeat is
+about b^2 / 2^97 for b beacons (below 10^-11 for 10^9 beacons, half a year of a 16-UAV swarm at 4 Hz),
+and the key is renewed per mission.
+
+Replay: the sequence ``n`` is this process's beacon counter started at the wall clock in microseconds
+(``n = max(n + 1, time_ns // 1000)``), so it keeps growing across a restart of the sender's node; a
+receiver accepts a beacon only when its ``n`` is greater than the last accepted one of that UAV (kept
+for as long as the receiver runs) and the sender's clock ``t`` is within MAX_CLOCK_SKEW_S of ours.  A
+receiver that restarts has forgotten the sequences: the clock check then refuses anything captured
+more than MAX_CLOCK_SKEW_S earlier, and a replay of a younger beacon can be accepted, each at most once
+(it is a true, seconds-old state, and the sender's next beacon supersedes it).  A sender whose wall
+clock was stepped back across its restart is refused (counted `replayed`) until its clock passes its
+last sequence.  A receiver accepts a beacon when it decrypts under the swarm key, the certificate
+chains to the deployment CA with CN ``uav-<i>`` for the body's ``uav`` (checked once per certificate,
+`protocol.pki.deployment.verify_role_certificate`), the signature verifies and the replay checks pass.
+A peer not heard for STALE_S is unknown again.
+
+`insecure=True` sends and accepts unsigned, unencrypted beacons (MAGIC ``PSU1``: MAGIC | u16 body
+length | body), for development without a PKI; a secure node never accepts an unsigned or an
+unencrypted beacon (nor the signed-only ``PSB1`` of earlier versions).  Counters (`counters`) record
+what was dropped and why; nothing is ever raised from the receive path.
 """
 
 from __future__ import annotations
@@ -34,6 +60,7 @@ import hashlib
 import json
 import logging
 import math
+import os
 import select
 import socket
 import struct
@@ -45,8 +72,14 @@ from pathlib import Path
 
 log = logging.getLogger("privswarm.uav.swarm")
 
-MAGIC_SIGNED = b"PSB1"
+MAGIC_SEALED = b"PSE1"  # signed, then encrypted under the swarm key
+MAGIC_SIGNED = b"PSB1"  # signed only (earlier versions): refused
 MAGIC_UNSIGNED = b"PSU1"
+NONCE_BYTES = 12
+TAG_BYTES = 16
+BODY_BUDGET = 384  # bytes of JSON body the padding covers (a beacon's body is under 300)
+MAX_SIGNATURE = 72  # DER ECDSA P-256 signatures are 70 to 72 bytes
+PAD_TO = 64
 STALE_S = 3.0  # a peer not heard for this long is unknown (three missed beacons at 1 Hz, twelve at 4 Hz)
 MAX_CLOCK_SKEW_S = 5.0  # NTP-synchronised companions agree far better; replays older than this are refused
 MAX_DATAGRAM = 4096
@@ -77,11 +110,13 @@ class BeaconCounters:
     sent: int = 0
     accepted: int = 0
     malformed: int = 0
-    unsigned: int = 0  # an unsigned beacon at a signed node
+    unsigned: int = 0  # an unsigned beacon at a secure node
+    unencrypted: int = 0  # a signed-only beacon (MAGIC_SIGNED) at a secure node
+    undecryptable: int = 0  # not this mission's swarm key, or altered on the way (AEAD tag check failed)
     bad_certificate: int = 0
     bad_signature: int = 0
     stale: int = 0  # sender clock off by more than MAX_CLOCK_SKEW_S
-    replayed: int = 0  # not newer than the last accepted beacon of that UAV
+    replayed: int = 0  # sequence not greater than the last accepted beacon of that UAV
     foreign: int = 0  # our own id, or a UAV outside the swarm
     send_errors: int = 0
 
@@ -143,18 +178,21 @@ class _Signer:
             return False
 
 
-@dataclass
-class _Last:
-    t: float
-    n: int
-
-
-def encode_beacon(body: dict, signer: _Signer | None) -> bytes:
+def encode_beacon(body: dict, signer: _Signer | None, aead=None) -> bytes:
+    """The datagram of `body`: signed by `signer` and sealed with `aead` (the swarm key's ChaCha20Poly1305), or,
+    with neither, the insecure unsigned form."""
     raw = json.dumps(body, separators=(",", ":"), allow_nan=False).encode()
-    if signer is None:
+    if signer is None and aead is None:
         return MAGIC_UNSIGNED + _U16.pack(len(raw)) + raw
-    head = MAGIC_SIGNED + _U16.pack(len(raw)) + raw + _U16.pack(len(signer.cert_der)) + signer.cert_der
-    return head + signer.sign(head)
+    if signer is None or aead is None:
+        raise ValueError("a secure beacon needs both the signing key and the swarm key")
+    inner = _U16.pack(len(raw)) + raw + _U16.pack(len(signer.cert_der)) + signer.cert_der
+    sig = signer.sign(MAGIC_SEALED + inner)
+    inner += _U16.pack(len(sig)) + sig
+    size = 6 + max(len(raw), BODY_BUDGET) + len(signer.cert_der) + max(len(sig), MAX_SIGNATURE)
+    inner += bytes(-(-size // PAD_TO) * PAD_TO - len(inner))  # one length per sender: the content stays hidden
+    nonce = os.urandom(NONCE_BYTES)
+    return MAGIC_SEALED + nonce + aead.encrypt(nonce, inner, MAGIC_SEALED)
 
 
 def _vec3(v: object) -> tuple[float, float, float] | None:
@@ -174,21 +212,28 @@ class SwarmLink:
     bind: tuple[str, int]
     peers: Mapping[int, tuple[str, int]]
     state_fn: Callable[[], dict | None]  # this node's current {"pos", "vel", "landed", "phase", "reached"}
-    key_dir: Path | None = None
+    key_dir: Path | None = None  # the deployment key directory: uav-<i>/, ca.pem and swarm/swarm.key
     insecure: bool = False
     rate_hz: float = DEFAULT_RATE_HZ
     counters: BeaconCounters = field(default_factory=BeaconCounters)
 
     def __post_init__(self) -> None:
         if not self.insecure and self.key_dir is None:
-            raise ValueError("a signed swarm link needs the key directory (or insecure=True)")
-        self._signer = None if self.insecure else _Signer(Path(self.key_dir), self.uav)
+            raise ValueError("a secure swarm link needs the key directory (or insecure=True)")
+        self._signer = self._aead = None
+        if not self.insecure:
+            from cryptography.hazmat.primitives.ciphers.aead import ChaCha20Poly1305
+
+            from protocol.pki.swarm_key import load_swarm_key
+
+            self._aead = ChaCha20Poly1305(load_swarm_key(Path(self.key_dir)))  # SwarmKeyError: missing, too open
+            self._signer = _Signer(Path(self.key_dir), self.uav)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(self.bind)
         self.sock.setblocking(False)
         self._lock = threading.Lock()
         self._states: dict[int, PeerState] = {}
-        self._last: dict[int, _Last] = {}
+        self._last: dict[int, int] = {}  # UAV -> sequence of its last accepted beacon
         self._seq = 0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -222,12 +267,12 @@ class SwarmLink:
         state = self.state_fn()
         if state is None:
             return
-        self._seq += 1
+        self._seq = max(self._seq + 1, time.time_ns() // 1000)  # grows across a restart too (module docstring)
         body = {"v": 1, "uav": self.uav, "n": self._seq, "t": time.time(), "pos": [float(v) for v in state["pos"]],
                 "vel": [float(v) for v in state["vel"]], "landed": bool(state["landed"]),
                 "phase": str(state["phase"]), "reached": int(state["reached"])}
         try:
-            datagram = encode_beacon(body, self._signer)
+            datagram = encode_beacon(body, self._signer, self._aead)
         except ValueError:  # a NaN in the telemetry: skip this beacon
             return
         for peer, address in self.peers.items():
@@ -247,31 +292,59 @@ class SwarmLink:
             c.malformed += 1
             return None
         magic = datagram[:4]
-        (blen,) = _U16.unpack_from(datagram, 4)
-        body_end = 6 + blen
-        if magic == MAGIC_UNSIGNED:
+        if magic == MAGIC_SEALED:
+            if self._aead is None:  # an insecure node has no swarm key
+                c.undecryptable += 1
+                return None
+            if len(datagram) < 4 + NONCE_BYTES + TAG_BYTES + 6:
+                c.malformed += 1
+                return None
+            from cryptography.exceptions import InvalidTag
+
+            try:
+                plain = self._aead.decrypt(datagram[4:4 + NONCE_BYTES], datagram[4 + NONCE_BYTES:], MAGIC_SEALED)
+            except (InvalidTag, ValueError, OverflowError):
+                c.undecryptable += 1
+                return None
+            inner = MAGIC_SEALED + plain  # from here on parsed like the signed layout, MAGIC first
+        elif magic == MAGIC_UNSIGNED:
             if not self.insecure:
                 c.unsigned += 1
                 return None
-            if len(datagram) != body_end:
-                c.malformed += 1
-                return None
-            cert_der = sig = b""
+            inner = datagram
         elif magic == MAGIC_SIGNED:
-            if len(datagram) < body_end + 2:
-                c.malformed += 1
-                return None
-            (clen,) = _U16.unpack_from(datagram, body_end)
-            cert_end = body_end + 2 + clen
-            cert_der, sig = datagram[body_end + 2:cert_end], datagram[cert_end:]
-            if not cert_der or not sig:
-                c.malformed += 1
-                return None
+            c.unencrypted += 1
+            return None
         else:
             c.malformed += 1
             return None
+        if len(inner) < 6:
+            c.malformed += 1
+            return None
+        (blen,) = _U16.unpack_from(inner, 4)
+        body_end = 6 + blen
+        if magic == MAGIC_UNSIGNED:
+            if len(inner) != body_end:
+                c.malformed += 1
+                return None
+            cert_der = sig = b""
+        else:
+            if len(inner) < body_end + 2:
+                c.malformed += 1
+                return None
+            (clen,) = _U16.unpack_from(inner, body_end)
+            cert_end = body_end + 2 + clen
+            if len(inner) < cert_end + 2:
+                c.malformed += 1
+                return None
+            (slen,) = _U16.unpack_from(inner, cert_end)
+            sig_end = cert_end + 2 + slen
+            cert_der, sig = inner[body_end + 2:cert_end], inner[cert_end + 2:sig_end]
+            if not cert_der or not sig or len(inner) < sig_end or inner[sig_end:].count(0) != len(inner) - sig_end:
+                c.malformed += 1
+                return None
         try:
-            body = json.loads(datagram[6:body_end])
+            body = json.loads(inner[6:body_end])
         except (ValueError, UnicodeDecodeError):
             c.malformed += 1
             return None
@@ -289,15 +362,12 @@ class SwarmLink:
         if uav == self.uav or not 0 <= uav < self.swarm_size:
             c.foreign += 1
             return None
-        if magic == MAGIC_SIGNED:
-            if self._signer is None:  # an insecure node cannot check signatures: it takes only unsigned beacons
-                c.bad_certificate += 1
-                return None
+        if magic == MAGIC_SEALED:
             key = self._signer.peer_key(cert_der, f"uav-{uav}")
             if key is None:
                 c.bad_certificate += 1
                 return None
-            if not _Signer.verify(key, sig, datagram[:len(datagram) - len(sig)]):
+            if not _Signer.verify(key, sig, inner[:cert_end]):
                 c.bad_signature += 1
                 return None
         if abs(float(t) - time.time()) > MAX_CLOCK_SKEW_S:
@@ -305,10 +375,10 @@ class SwarmLink:
             return None
         with self._lock:
             last = self._last.get(uav)
-            if last is not None and (float(t), n) <= (last.t, last.n):
+            if last is not None and n <= last:
                 c.replayed += 1
                 return None
-            self._last[uav] = _Last(float(t), n)
+            self._last[uav] = n
             state = PeerState(uav, pos, vel, body["landed"], body["phase"], body["reached"], float(t),
                               time.monotonic())
             self._states[uav] = state
@@ -340,4 +410,8 @@ class SwarmLink:
                     break
                 except OSError:
                     return
-                self.receive(datagram)
+                try:
+                    self.receive(datagram)
+                except Exception:  # noqa: BLE001 (receive counts what it drops; this is only a safety net)
+                    self.counters.malformed += 1
+                    log.exception("swarm beacon dropped")
