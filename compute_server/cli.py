@@ -14,6 +14,7 @@ from parties.daemon_cli import (
     KeysOpt,
     LogOpt,
     ModelOpt,
+    OpsOpt,
     TimeoutOpt,
     run_party_daemon,
 )
@@ -27,11 +28,11 @@ def run(
     config: ConfigOpt = None, deployment: DeploymentOpt = None, addresses: AddressesOpt = None,
     bind: BindOpt = None, keys_dir: KeysOpt = None, insecure: InsecureOpt = False,
     op_timeout: TimeoutOpt = None, max_batch: BatchOpt = None, log_level: LogOpt = "INFO",
-    model_shares: ModelOpt = None,
+    model_shares: ModelOpt = None, serve_ops_to_uavs: OpsOpt = False,
 ) -> None:
     """Serve client requests as the compute server (party 2) until SIGTERM or Ctrl-C."""
     run_party_daemon(2, config, deployment, addresses, bind, keys_dir, insecure, op_timeout, max_batch, log_level,
-                     model_shares)
+                     model_shares, serve_ops_to_uavs=serve_ops_to_uavs)
 
 
 @app.callback()

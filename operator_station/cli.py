@@ -16,6 +16,7 @@ from parties.daemon_cli import (
     KeysOpt,
     LogOpt,
     ModelOpt,
+    OpsOpt,
     TimeoutOpt,
     run_party_daemon,
 )
@@ -31,11 +32,11 @@ def run(
     config: ConfigOpt = None, deployment: DeploymentOpt = None, addresses: AddressesOpt = None,
     bind: BindOpt = None, keys_dir: KeysOpt = None, insecure: InsecureOpt = False,
     op_timeout: TimeoutOpt = None, max_batch: BatchOpt = None, log_level: LogOpt = "INFO",
-    model_shares: ModelOpt = None,
+    model_shares: ModelOpt = None, serve_ops_to_uavs: OpsOpt = False,
 ) -> None:
     """Serve client requests as operator station INDEX until SIGTERM or Ctrl-C."""
     run_party_daemon(index, config, deployment, addresses, bind, keys_dir, insecure, op_timeout, max_batch,
-                     log_level, model_shares)
+                     log_level, model_shares, serve_ops_to_uavs=serve_ops_to_uavs)
 
 
 @app.callback()

@@ -10,6 +10,14 @@ Flow of a request (all keys under privswarm/<deployment>/):
 The schedule depends only on public metadata (protocol.net.messages.RequestHeader's
 public digest).  Bad requests are rejected with a logged reason and the daemon
 keeps serving; a failed MPC session (timeout, lost peer) fails its batch only.
+Who may call what: the client of a request is its key's client chunk, which the access
+control (protocol.net.zenoh_acl) lets only that UAV's certificate put on, so it is
+authenticated; every client is a UAV identity (the PKI issues no other client
+certificates) and may run only the programs that declare UAV callers (gpt2.generate),
+the engine's ops.* only with `serve_ops_to_uavs` (parties.programs.authorize).  Before a
+request is decoded its size is checked against the largest legitimate request of this
+daemon (`_request_limit`) and its client's requests in flight against
+`max_pending_per_client`; both refusals are sent to the client at once.
 When a link it dials (to a party j < its own index) comes up, a party echoes over it
 (ctl/<party>/<j>: ping(nonce), answered by pong(nonce)) and reopens its zenoh session
 if no echo returns (parties.link_check says why).
@@ -30,7 +38,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from parties import generation
 from parties.link_check import LinkChecker
-from parties.programs import REGISTRY, ProgramError, lookup
+from parties.programs import BENCHMARK, REGISTRY, UAV, ProgramError, authorize, elements, lookup
 from parties.schedule import DEFAULT_ARRIVAL_DEADLINE_S, Scheduler
 from protocol.mpc import io
 from protocol.mpc.errors import FrameError, ProtocolError
@@ -52,6 +60,10 @@ RELINK_MAX_INTERVAL_S = 300.0
 they keep failing, up to the maximum), so a peer that never echoes cannot keep this party relinking."""
 RELINK_OPEN_ATTEMPTS = 10
 """Tries (1 s apart) to open the new zenoh session of a relink before the error propagates."""
+REQUEST_LINK_SLACK = 4
+"""The parties' zenoh links drop (low_pass_filter, protocol.net.zenoh_config) a request message longer than this
+many times the daemon's own request limit before it reaches the daemon; one between the two bounds reaches the
+daemon, which refuses it before decoding with an error to its client."""
 
 
 class DaemonConfig(BaseModel):
@@ -77,6 +89,15 @@ class DaemonConfig(BaseModel):
                                       "gpt2.generate)")
     model_hash: Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")] | None = Field(
         None, description="refuse to start unless the shared model has this hash")
+    serve_ops_to_uavs: bool = Field(
+        False, description="serve the engine's ops.* programs to UAV identities: benchmarks and tests only (an op "
+        "on a large input makes the parties send far more than the request); otherwise a UAV may call only "
+        "gpt2.generate")
+    max_pending_per_client: Annotated[int, Field(ge=1, le=4096)] = Field(
+        4, description="requests one client may have waiting at this party; more are refused at once")
+    max_ops_input_elements: Annotated[int, Field(ge=1, le=messages.MAX_INPUT_ELEMENTS)] = Field(
+        1 << 17, description="most input elements (and output elements) of one ops.* request, with "
+        "serve_ops_to_uavs; larger ones are refused at once")
 
 
 def load_config(path: Path | None, overrides: dict[str, Any]) -> DaemonConfig:
@@ -136,6 +157,22 @@ class PartyDaemon:
         self._last_relink = -float("inf")
         self.served = 0
         self.model: generation.LoadedModel | None = None
+        self._callers = {UAV} | ({BENCHMARK} if config.serve_ops_to_uavs else set())
+        self._max_request_bytes = self._request_limit()
+
+    def _request_limit(self) -> int:
+        """Bytes of the largest legitimate request to this party: a gpt2.generate prompt of the served model's
+        every position (bit-packed one-hot, as the UAV client sends it) and, with serve_ops_to_uavs, an op on
+        max_ops_input_elements ring elements, each with its headers (protocol.net.messages.request_bytes_bound)."""
+        bounds = [messages.request_bytes_bound([])]
+        if self.model is not None:
+            s = self.model.shape
+            bounds.append(messages.request_bytes_bound([messages.bits_bytes((1, s.n_positions, s.vocab_size))]))
+        if self.config.serve_ops_to_uavs:
+            arity = max(len(p.inputs) for p in REGISTRY.values() if BENCHMARK in p.callers)
+            payload = messages.RING_ELEMENT_BYTES * self.config.max_ops_input_elements
+            bounds.append(messages.request_bytes_bound([payload] + [0] * (arity - 1)))
+        return max(bounds)
 
     # -- set-up -------------------------------------------------------------------
     def _uav_roles(self) -> list[str]:
@@ -155,6 +192,7 @@ class PartyDaemon:
             s = self.model.shape
             log.info(_kv(event="model_loaded", model=self.model.manifest.model_hash[:16], layers=s.n_layer,
                          width=s.n_embd, vocab=s.vocab_size))
+        self._max_request_bytes = self._request_limit()
         tls, acl = None, None
         if not cfg.insecure:
             if cfg.keys_dir is None:
@@ -167,12 +205,16 @@ class PartyDaemon:
         # 30 s whatever --op-timeout says, and the party can serve nothing, not even SIGTERM, meanwhile).
         # At least 1 s, so that a short op timeout does not close links on an ordinary burst.
         tuning = zc.LinkTuning(block_wait_before_close_us=int(max(cfg.op_timeout_s, 1.0) * 1e6))
+        request_link_limit = REQUEST_LINK_SLACK * self._max_request_bytes
         self._zenoh_settings = zc.party_settings(self.index, cfg.addresses, tls=tls, insecure=cfg.insecure,
-                                                 bind=cfg.bind, access_control=acl, tuning=tuning)
+                                                 bind=cfg.bind, access_control=acl, tuning=tuning,
+                                                 ingress_size_limits=((self.keys.requests_to(self.index),
+                                                                       request_link_limit),))
         self._open_network()
         self._links.start()
         log.info(_kv(event="started", role=self.role, deployment=cfg.deployment, tls=not cfg.insecure,
-                     listen=cfg.bind or cfg.addresses[self.index]))
+                     listen=cfg.bind or cfg.addresses[self.index], max_request_bytes=self._max_request_bytes,
+                     ops_for_uavs=cfg.serve_ops_to_uavs))
 
     def _open_network(self) -> None:
         """Open the zenoh session and declare everything this party listens and publishes on."""
@@ -214,9 +256,12 @@ class PartyDaemon:
 
     # -- link checks (parties.link_check) --------------------------------------------
     def _on_presence(self, role: str, alive: bool) -> None:
-        """zenoh callback: a link this party connects came (back) up: echo over it."""
+        """zenoh callback: a link this party connects came (back) up: echo over it.  The leader left: its orders
+        for the requests pending here may be lost (handled on the main loop, `_drop_pending`)."""
         if alive and role in PARTY_ROLES and PARTY_ROLES.index(role) < self.index:
             self._links.watch(PARTY_ROLES.index(role))
+        if not alive and role == PARTY_ROLES[LEADER] and self.index != LEADER:
+            self._events.put(("leader_lost", "", b""))
 
     def _on_ctl_sample(self, key: str, payload: bytes) -> None:
         """zenoh callback: echoes are handled at once, other control messages on the main loop."""
@@ -247,6 +292,7 @@ class PartyDaemon:
         self._last_relink = now
         log.warning(_kv(event="relink", role=self.role, peers=peers,
                         reason="a link did not echo after it came up; reopening the zenoh session"))
+        self._drop_pending("this party lost its link to the others (relinked); ask again")
         self._links.reset()
         self._close_network()
         for attempt in range(1, RELINK_OPEN_ATTEMPTS + 1):
@@ -281,6 +327,8 @@ class PartyDaemon:
                     self._on_request(key, payload)
                 elif kind == "ctl":
                     self._on_control(key, payload)
+                elif kind == "leader_lost":
+                    self._drop_pending("the leader (party 0) left the network; ask again")
                 if self._scheduler is not None:
                     self._schedule()
                 elif self._to_leader:
@@ -299,13 +347,28 @@ class PartyDaemon:
             return
         client, request_id, _ = parsed
         try:
+            # Both bounds before decoding: the key's client is authenticated (only its certificate may put there).
+            if len(payload) > self._max_request_bytes:
+                raise messages.MessageError(f"request of {len(payload)} bytes exceeds this party's limit of "
+                                            f"{self._max_request_bytes} bytes (its largest legitimate request)")
+            held = sum(1 for h, _ in self._pending.values() if h.client == client)
+            if held >= self.config.max_pending_per_client:
+                raise messages.MessageError(f"too many requests in flight: {held} of this client's requests are "
+                                            f"pending here, at most {self.config.max_pending_per_client} allowed")
             header, inputs = messages.decode_request(payload, self.index)
             if (header.client, header.request_id, header.deployment) != (client, request_id, self.config.deployment):
                 raise messages.MessageError("request key and header disagree")
             if request_id in self._seen:
                 raise messages.MessageError("duplicate request id (replayed request)")
-            lookup(header.program, [s.name for s in header.inputs], header.params,
-                   [tuple(s.shape) for s in header.inputs], [s.frac for s in header.inputs], self.model)
+            shapes = [tuple(s.shape) for s in header.inputs]
+            program = lookup(header.program, [s.name for s in header.inputs], header.params, shapes,
+                             [s.frac for s in header.inputs], self.model)
+            authorize(program, self._callers)
+            if UAV not in program.callers:  # an engine op, served with serve_ops_to_uavs: bounded per request
+                n_in, n_out = elements(program, shapes)
+                if max(n_in, n_out) > self.config.max_ops_input_elements:
+                    raise ProgramError(f"request of {n_in} input and {n_out} output elements exceeds this party's "
+                                       f"limit of {self.config.max_ops_input_elements} for the engine's ops")
         except (FrameError, ProgramError) as exc:
             log.warning(_kv(event="request_rejected", client=client, request=request_id[:16], reason=str(exc)))
             self._send_error(client, request_id, str(exc))
@@ -315,6 +378,16 @@ class PartyDaemon:
         log.info(_kv(event="request", client=client, request=request_id[:16], program=header.program,
                      shapes=[tuple(s.shape) for s in header.inputs]))
         self._tell_leader(Control(type="have", request_ids=[request_id], digest=header.public_digest()))
+
+    def _drop_pending(self, reason: str) -> None:
+        """Fail every request waiting here: the leader's run or reject orders for them may have been lost with
+        the link, and a request no order reaches would wait here for ever, counted against its client's
+        max_pending_per_client."""
+        for rid, (header, _) in list(self._pending.items()):
+            log.warning(_kv(event="request_rejected", client=header.client, request=rid[:16], reason=reason))
+            self._send_error(header.client, rid, reason)
+        self._pending.clear()
+        self._to_leader.clear()
 
     def _remember(self, request_id: str) -> None:
         self._seen[request_id] = None

@@ -29,13 +29,16 @@ BatchOpt = Annotated[int | None, typer.Option(
     "--max-batch", help="Most requests run together in one MPC session (default 8).")]
 ModelOpt = Annotated[Path | None, typer.Option(
     "--model-shares", help="Share directory from `privswarm model share`; serves gpt2.generate requests.")]
+OpsOpt = Annotated[bool, typer.Option(
+    "--serve-ops-to-uavs", help="Serve the engine's ops.* programs to UAV identities (benchmarks and tests only; "
+    "by default a UAV may call only gpt2.generate).")]
 LogOpt = Annotated[str, typer.Option("--log-level", help="Logging level: DEBUG, INFO, WARNING or ERROR.")]
 
 
 def run_party_daemon(
     party: int, config: Path | None, deployment: str | None, addresses: str | None, bind: str | None,
     keys_dir: Path | None, insecure: bool, op_timeout: float | None, max_batch: int | None, log_level: str,
-    model_shares: Path | None = None,
+    model_shares: Path | None = None, serve_ops_to_uavs: bool = False,
 ) -> None:
     """Validate the configuration and serve until SIGTERM/SIGINT."""
     logging.basicConfig(level=log_level.upper(), stream=sys.stderr,
@@ -50,6 +53,7 @@ def run_party_daemon(
         "party": party, "deployment": deployment, "bind": bind, "keys_dir": str(keys_dir) if keys_dir else None,
         "insecure": True if insecure else None, "op_timeout_s": op_timeout, "max_batch": max_batch,
         "model_shares": str(model_shares) if model_shares else None,
+        "serve_ops_to_uavs": True if serve_ops_to_uavs else None,
         "addresses": [a.strip() for a in addresses.split(",")] if addresses else None,
     }
     try:
@@ -59,4 +63,7 @@ def run_party_daemon(
         raise typer.Exit(2) from None
     if cfg.insecure:
         logging.getLogger("privswarm.party").warning("running with --insecure: no TLS, no access control")
+    if cfg.serve_ops_to_uavs:
+        logging.getLogger("privswarm.party").warning("serving the engine's ops.* to UAV identities "
+                                                     "(serve_ops_to_uavs): benchmarks and tests only")
     serve_forever(cfg)

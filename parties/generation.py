@@ -14,7 +14,7 @@ from pathlib import Path
 import torch
 
 from parties.gpt2 import GPT2Shape, SecureGPT2
-from parties.programs import ProgramError, register
+from parties.programs import UAV, ProgramError, register
 from parties.weights import Manifest, PartyShares, load_party_shares, party_weights
 from protocol.mpc.arith import RightLimbCache
 from protocol.mpc.party import Party
@@ -92,4 +92,4 @@ def _generate_batch(ctx: Party, model: LoadedModel, inputs: list[dict[str, AShar
 
 
 register(PROGRAM, ("prompt",), None, "greedy generation on the deployment's shared model", PARAMS,
-         model_check=check_request, batched=_generate_batch)
+         model_check=check_request, batched=_generate_batch, callers=(UAV,))

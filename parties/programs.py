@@ -4,6 +4,13 @@ A program takes this party's shares of the client's inputs (by name) and the
 request's public parameters, and returns shares of its outputs (by name).  It
 is the same code at all three parties.  Parameters are public and validated
 here; anything unexpected is a clear error before any communication.
+
+Every program declares who may call it (`Program.callers`): `UAV` for what a UAV
+identity (role uav-N, the only client identity the deployment's PKI issues) may run,
+i.e. `gpt2.generate`; `BENCHMARK` for the engine's `ops.*` programs, which a daemon
+serves to clients only with its `serve_ops_to_uavs` switch (benchmarks and tests):
+an op on a large input makes the parties send far more than the request (a 131 KB
+bit input to ops.exp made party 0 send 275 MB).  The daemon checks it (`authorize`).
 """
 
 from __future__ import annotations
@@ -19,6 +26,13 @@ from protocol.mpc.shares import AShare, broadcast_shape
 from protocol.net.messages import MAX_INPUT_ELEMENTS
 
 ProgramFn = Callable[[dict[str, AShare], dict], dict[str, AShare]]
+
+UAV = "uav"
+"""Caller class of a UAV identity (a client certificate's role uav-N): may call programs that declare it."""
+BENCHMARK = "benchmark"
+"""Caller class the engine's ops.* declare: served to UAV identities only by a daemon whose config sets
+serve_ops_to_uavs (benchmarks and tests)."""
+CALLER_CLASSES = (UAV, BENCHMARK)
 
 
 class ProgramError(ProtocolError):
@@ -46,6 +60,8 @@ class Program:
     batched: BatchFn | None = None
     """For a program on the deployment's model: requests with the same parameters run as one batch (then `fn` is
     unused); every round of the batch is shared by its requests."""
+    callers: frozenset[str] = frozenset({BENCHMARK})
+    """Who may call it (UAV, BENCHMARK): see the module docstring and `authorize`."""
 
 
 def _unary(fn: Callable[[AShare], AShare]) -> ProgramFn:
@@ -57,10 +73,14 @@ REGISTRY: dict[str, Program] = {}
 
 def register(name: str, inputs: tuple[str, ...], fn: ProgramFn | None, description: str,
              params: dict[str, tuple[type, ...]] | None = None, check: ShapeCheck | None = None,
-             model_check: ModelCheck | None = None, batched: BatchFn | None = None) -> None:
+             model_check: ModelCheck | None = None, batched: BatchFn | None = None,
+             callers: tuple[str, ...] = (BENCHMARK,)) -> None:
     if (fn is None) == (batched is None):
         raise ValueError(f"program {name!r} needs exactly one of fn and batched")
-    REGISTRY[name] = Program(name, inputs, params or {}, fn, description, check, model_check, batched)
+    if not callers or not set(callers) <= set(CALLER_CLASSES):
+        raise ValueError(f"program {name!r}: callers must be some of {CALLER_CLASSES}")
+    REGISTRY[name] = Program(name, inputs, params or {}, fn, description, check, model_check, batched,
+                             frozenset(callers))
 
 
 # -- shape and parameter checks: run by `lookup` on the public metadata, so a request the
@@ -156,3 +176,29 @@ def lookup(name: str, input_names: list[str], params: dict, shapes: list[tuple[i
     if shapes is not None and program.model_check is not None:
         program.model_check(model, [tuple(s) for s in shapes], list(fracs or []), params)
     return program
+
+
+def authorize(program: Program, caller_classes: set[str] | frozenset[str]) -> None:
+    """ProgramError unless a caller of one of `caller_classes` may call `program` (the daemon passes {UAV}, plus
+    BENCHMARK when its config serves the engine's ops to UAV identities)."""
+    if not program.callers & set(caller_classes):
+        served = sorted(p.name for p in REGISTRY.values() if p.callers & set(caller_classes))
+        raise ProgramError(f"program '{program.name}' is not served to UAV identities here (they may call "
+                           f"{', '.join(served) or 'nothing'}; the engine's ops.* only with the daemon's "
+                           f"serve_ops_to_uavs switch, for benchmarks and tests)")
+
+
+def elements(program: Program, shapes: list[tuple[int, ...]]) -> tuple[int, int]:
+    """(input elements, output elements) of a request, for the daemon's per-request bound on the engine's ops: the
+    output is as large as the largest input or, for the binary ops, their broadcast or matrix-product shape (a
+    broadcast of [n, 1] by [1, n] has n^2 outputs from 2n inputs)."""
+    n_in = sum(math.prod(s) for s in shapes)
+    out = max((math.prod(s) for s in shapes), default=0)
+    if program.name == "ops.mul" and len(shapes) == 2:
+        b = broadcast_shape(*shapes)
+        out = math.prod(b) if b is not None else out
+    elif program.name == "ops.matmul" and len(shapes) == 2 and min(len(shapes[0]), len(shapes[1])) >= 2:
+        batch = broadcast_shape(shapes[0][:-2], shapes[1][:-2])
+        if batch is not None:
+            out = math.prod((*batch, shapes[0][-2], shapes[1][-1]))
+    return n_in, out

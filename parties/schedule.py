@@ -47,7 +47,12 @@ class Scheduler:
         """Party `party` holds a valid part of `request_id` with this public digest."""
         if party not in range(NUM_PARTIES):
             raise ValueError(f"no party {party}")
-        if request_id in self._done or request_id in self._ready:
+        if request_id in self._done:
+            # A late part of a request already run or rejected: reject it again, so that the party holding it
+            # drops it (it would otherwise wait at that party forever, counted in its client's requests in flight).
+            self._rejected.append((request_id, "this request was already run or rejected (a late part of it)"))
+            return
+        if request_id in self._ready:
             return
         now = time.monotonic() if now is None else now
         entry = self._pending.setdefault(request_id, _Pending(now))

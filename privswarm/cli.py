@@ -350,11 +350,16 @@ def keys_init(
     for path in keys.files():
         typer.echo(f"  wrote {path}")
     from protocol.pki.mavlink_keys import create_mavlink_keys  # MAVLink 2 signing keys, one per UAV
+    from protocol.pki.swarm_key import create_swarm_key  # the swarm beacons' key, shared by the UAVs only
 
-    for k in create_mavlink_keys(directory, uavs, overwrite=overwrite):
+    for k in create_mavlink_keys(directory, uavs, overwrite=overwrite, swarm_key=False):
         typer.echo(f"  {'wrote' if k.created else 'kept'} {k.path}")
+    if uavs:
+        s = create_swarm_key(directory, overwrite=overwrite)
+        typer.echo(f"  {'wrote' if s.created else 'kept'} {s.path}")
     typer.echo(
-        f"Keep {keys.ca_key} offline once the nodes are provisioned; each node needs ca.pem and its own role files."
+        f"Keep {keys.ca_key} offline once the nodes are provisioned; each node needs ca.pem and its own role files "
+        "(a UAV also its mavlink/uav-<i>.key and swarm/swarm.key; a party never gets those)."
     )
 
 

@@ -31,7 +31,10 @@ SESSION_ID_BYTES = 16
 MAX_PAYLOAD_BYTES = 1 << 30
 """1 GiB: larger than any single message of GPT-2 base inference (the largest,
 an LM-head output of 32 x 50257 int64, is ~13 MB); anything bigger is refused
-before allocation."""
+before allocation.  It is also the party sessions' zenoh max_message_size
+(protocol.net.zenoh_config: one limit for all of a session's links; a daemon's
+batch may hold up to 256 requests, whose largest frame is not measured); a UAV's requests are bounded far
+tighter (protocol.net.messages.request_bytes_bound, parties.daemon)."""
 
 DTYPE_CODES: dict[torch.dtype, int] = {torch.int64: 1, torch.uint8: 2}
 CODE_DTYPES = {code: dtype for dtype, code in DTYPE_CODES.items()}

@@ -39,6 +39,8 @@ MAX_INPUT_ELEMENTS = 1 << 24
 prompt over GPT-2's vocabulary is not needed online; a bound keeps allocation safe."""
 
 MAX_INPUTS = 16
+RING_ELEMENT_BYTES = 8
+"""An int64 element of a ring ("ring") input's full component."""
 CLIENT_SENDER = 255  # frame sender id of an outside client
 _PREFIX = struct.Struct("<4sBI")
 _NAME = re.compile(r"^[a-z0-9][a-z0-9._-]{0,63}$")
@@ -120,6 +122,22 @@ class ErrorReport(BaseModel):
 
 class MessageError(FrameError):
     """A client or party message failed validation."""
+
+
+def request_bytes_bound(payload_bytes: list[int]) -> int:
+    """The largest request message whose full components carry these payload sizes (bytes, one per frame): the
+    prefix, the largest JSON header allowed (MAX_HEADER_BYTES) and one frame header per component.
+
+    A party daemon refuses a request longer than the bound of the largest request it serves before decoding
+    it (parties.daemon): e.g. for gpt2.generate on the shipped model (128 positions, 2048-token vocabulary)
+    the prompt is a bit-packed [1, 128, 2048] one-hot, 32 KiB, so the bound is 9 + 64 KiB + 88 + 32 KiB.
+    """
+    return _PREFIX.size + MAX_HEADER_BYTES + sum(framing.HEADER_BYTES + n for n in payload_bytes)
+
+
+def bits_bytes(shape) -> int:
+    """Payload bytes of a boolean ("bits") input of `shape` (bit-packed, as the client sends it)."""
+    return io.packed_bytes(shape)
 
 
 def _pack(tag: bytes, header: BaseModel, frames: list[bytes]) -> bytes:

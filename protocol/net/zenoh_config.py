@@ -36,6 +36,17 @@ DEFAULT_CONFIG.json5 / https://zenoh.io/docs/manual/tls):
   transport/link/rx/{buffer_size, max_message_size}
   transport/shared_memory/enabled        false by default (see LinkTuning)
   access_control                         inserted verbatim when given (extension point)
+  low_pass_filter                        [{id, flows: ["ingress"], messages: ["put"], key_exprs, size_limit}]:
+                                         zenoh drops a put on those keys whose payload exceeds size_limit bytes
+                                         (NodeSettings.ingress_size_limits; the parties bound UAV requests)
+
+Message sizes.  `transport/link/rx/max_message_size` is one limit for every link of a
+session, so a party's (whose one listener takes both the other parties and the UAVs)
+stays at the engine's frame bound (`protocol.mpc.framing.MAX_PAYLOAD_BYTES` plus a
+header): that is what party-to-party frames are allowed (the largest frame of a batch of
+up to 256 requests of the served model was not measured, so the engine's bound is kept).
+A UAV's requests are bounded far tighter, per key: the daemon sizes `ingress_size_limits`
+on its request keys from its largest legitimate request (parties.daemon, protocol.net.messages.request_bytes_bound).
 
 The tuning defaults are the measured best of protocol/net/zenoh_transport.py's
 module docstring.
@@ -173,6 +184,8 @@ class NodeSettings:
     access_control: dict[str, Any] | None = None
     extra: dict[str, Any] | None = None
     name: str = "node"
+    ingress_size_limits: tuple[tuple[str, int], ...] = ()
+    """(key expression, bytes): incoming puts on those keys with a larger payload are dropped by zenoh."""
 
     @property
     def scheme(self) -> str:
@@ -224,6 +237,11 @@ def settings_json(settings: NodeSettings) -> dict[str, Any]:
     }
     if settings.access_control is not None:
         doc["access_control"] = copy.deepcopy(settings.access_control)
+    if settings.ingress_size_limits:
+        doc["low_pass_filter"] = [
+            {"id": f"size-limit-{k}", "flows": ["ingress"], "messages": ["put"], "key_exprs": [key_expr],
+             "size_limit": int(limit)}
+            for k, (key_expr, limit) in enumerate(settings.ingress_size_limits)]
     return doc
 
 

@@ -387,7 +387,8 @@ class MavlinkVehicle:
     def _handle(self, msg: mavlink.MAVLink_message, addr: tuple[str, int]) -> None:
         kind = msg.get_type()
         src = (msg.get_srcSystem(), msg.get_srcComponent())
-        if src == (self.system_id, COMPONENT_ID):  # our own id: a loop or a spoof, never a command
+        if src == (self.system_id, COMPONENT_ID):  # our own id: the link drops these first (counters.own), so
+            # they never make a telemetry peer either; kept here so a command never comes from our own id
             self.counters.ignored += 1
         elif kind == "HEARTBEAT":
             self.counters.heartbeats += 1

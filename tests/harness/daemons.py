@@ -89,7 +89,7 @@ class Daemons:
 
     def __init__(self, root: Path, *, deployment: str = "test", insecure: bool = False, uavs: int = 2,
                  op_timeout: float | None = None, max_batch: int | None = None,
-                 extra_args: tuple[str, ...] = ()) -> None:
+                 serve_ops_to_uavs: bool = False, extra_args: tuple[str, ...] = ()) -> None:
         self.root = Path(root)
         self.root.mkdir(parents=True, exist_ok=True)
         self.deployment = deployment
@@ -97,6 +97,7 @@ class Daemons:
         self.insecure = insecure
         self.op_timeout = op_timeout
         self.max_batch = max_batch
+        self.serve_ops_to_uavs = serve_ops_to_uavs  # the engine's ops.* for UAV clients: the tests that call them
         self.extra_args = tuple(extra_args)
         self.keys = None if insecure else init_deployment(self.root / "keys", uavs)
         self.uav_roles = [f"uav-{i}" for i in range(uavs)]
@@ -122,6 +123,8 @@ class Daemons:
             cmd += ["--op-timeout", str(self.op_timeout)]
         if self.max_batch is not None:
             cmd += ["--max-batch", str(self.max_batch)]
+        if self.serve_ops_to_uavs:
+            cmd.append("--serve-ops-to-uavs")
         return cmd + list(self.extra_args)
 
     def start_party(self, i: int) -> subprocess.Popen:
@@ -385,7 +388,8 @@ def error_reasons(replies: list[Reply]) -> dict[int, str]:
 
 
 def warm_client(d: Daemons, name: str = "uav-0"):
-    """A client of `d` that has completed one request, so the parties' mesh is known to be up."""
+    """A client of `d` that has completed one request, so the parties' mesh is known to be up (an ops.mul: `d`
+    serves the engine's ops to UAVs, serve_ops_to_uavs)."""
     client = d.client(name)
     x = torch.ones(2, dtype=torch.float64)
     client.call("ops.mul", {"x": x, "y": x}, timeout_s=60)

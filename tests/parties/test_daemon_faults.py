@@ -45,6 +45,8 @@ from uav_node.links.mpc_client import MpcRequestError
 
 OP_TIMEOUT_S = 5.0
 ARRIVAL_DEADLINE_S = 2.0
+LONG_CALL_ELEMENTS = 256 * 8192
+"""The killed-party tests' ops.argmax input (max_ops_input_elements of this deployment)."""
 pytestmark = pytest.mark.timeout(120)
 
 
@@ -52,8 +54,9 @@ pytestmark = pytest.mark.timeout(120)
 def daemons(tmp_path_factory):
     root = tmp_path_factory.mktemp("faults")
     config = root / "daemon.json"
-    config.write_text(json.dumps({"arrival_deadline_s": ARRIVAL_DEADLINE_S}))
-    d = Daemons(root, uavs=2, op_timeout=OP_TIMEOUT_S, extra_args=("--config", str(config)))
+    config.write_text(json.dumps({"arrival_deadline_s": ARRIVAL_DEADLINE_S,
+                                  "max_ops_input_elements": LONG_CALL_ELEMENTS}))
+    d = Daemons(root, uavs=2, op_timeout=OP_TIMEOUT_S, serve_ops_to_uavs=True, extra_args=("--config", str(config)))
     try:
         d.start()
         yield d
@@ -339,7 +342,8 @@ def test_fuzz_decode_request_and_on_request_never_raise():
     controls = Collector(session, f"privswarm/{deployment}/ctl/**")
     daemons = []
     for p in range(3):
-        d = PartyDaemon(DaemonConfig(party=p, deployment=deployment, insecure=True,
+        d = PartyDaemon(DaemonConfig(party=p, deployment=deployment, insecure=True, serve_ops_to_uavs=True,
+                                     max_pending_per_client=4096,  # nothing is ever run here: all stay pending
                                      addresses=["127.0.0.1:1", "127.0.0.1:2", "127.0.0.1:3"]))
         d.session = session  # start() is never called: no listener, no subscriptions, no peers
         for j in range(3):

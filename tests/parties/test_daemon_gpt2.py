@@ -25,7 +25,8 @@ def model_and_daemons(tmp_path_factory):
     share_model(root / "model", root / "shares")
     config = root / "daemon.json"
     config.write_text('{"batch_window_s": 1.0}')  # wide enough that two concurrent UAV requests share a batch
-    d = Daemons(root, uavs=2, extra_args=("--model-shares", str(root / "shares"), "--config", str(config)))
+    d = Daemons(root, uavs=2, serve_ops_to_uavs=True,  # warm_client's ops.mul
+                extra_args=("--model-shares", str(root / "shares"), "--config", str(config)))
     try:
         d.start()
         yield model, d

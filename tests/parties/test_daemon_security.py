@@ -49,7 +49,7 @@ def _warm(d: Daemons) -> None:
 
 @pytest.fixture(scope="module")
 def secure(tmp_path_factory):
-    d = Daemons(tmp_path_factory.mktemp("secure"), deployment="sec", uavs=2)
+    d = Daemons(tmp_path_factory.mktemp("secure"), deployment="sec", uavs=2, serve_ops_to_uavs=True)
     try:
         d.start()
         _warm(d)
@@ -60,7 +60,7 @@ def secure(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def open_deployment(tmp_path_factory):
-    d = Daemons(tmp_path_factory.mktemp("open"), deployment="open", insecure=True)
+    d = Daemons(tmp_path_factory.mktemp("open"), deployment="open", insecure=True, serve_ops_to_uavs=True)
     try:
         d.start()
         _warm(d)

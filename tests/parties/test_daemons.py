@@ -29,7 +29,7 @@ pytestmark = pytest.mark.timeout(120)
 
 @pytest.fixture(scope="module")
 def daemons(tmp_path_factory):
-    d = Daemons(tmp_path_factory.mktemp("daemons"), uavs=2)
+    d = Daemons(tmp_path_factory.mktemp("daemons"), uavs=2, serve_ops_to_uavs=True)
     try:
         d.start()
         yield d

@@ -94,3 +94,19 @@ def test_reports_queued_behind_a_long_session_do_not_expire_the_request():
     s.expire(now=45.5)
     (rejected,) = s.take_rejections()
     assert rejected[0] == "q" and "parties [1, 2]" in rejected[1]
+
+
+def test_a_late_part_of_a_request_already_rejected_or_run_is_rejected_again():
+    """So that the party holding the late part drops it: it would otherwise stay pending there for ever, counted
+    against its client's requests in flight (parties.daemon's max_pending_per_client)."""
+    s = Scheduler(arrival_deadline_s=1.0)
+    s.note(1, "r", "d", now=0.0)
+    s.expire(now=2.0)
+    assert [rid for rid, _ in s.take_rejections()] == ["r"]
+    s.note(2, "r", "d", now=3.0)  # party 2's part arrives after the rejection
+    assert [(rid, "already run or rejected" in why) for rid, why in s.take_rejections()] == [("r", True)]
+    for p in range(3):
+        s.note(p, "ran", "d")
+    assert s.next_batch() == ["ran"]
+    s.note(1, "ran", "d")
+    assert [rid for rid, _ in s.take_rejections()] == ["ran"] and s.next_batch() == []

@@ -474,3 +474,55 @@ def test_mavlink_key_files_are_private_and_made_by_keys_init(tmp_path: Path) -> 
         load_mavlink_key(tmp_path / "pki", 2)
     with pytest.raises(ValueError, match="key directory"):  # signing is the default: no keys, no vehicle
         MavlinkSwarm(SwarmSim(parse_scenario(SCENARIO)), base_port=0)
+
+
+# ---------------------------------------------------------------- the vehicle's own frames, replayed
+
+def _datagrams(sock: socket.socket) -> list[bytes]:
+    out = []
+    while True:
+        try:
+            out.append(sock.recv(65535))
+        except (BlockingIOError, InterruptedError):
+            return out
+
+
+def test_a_replayed_vehicle_frame_makes_no_telemetry_peer(signed) -> None:
+    """A frame the vehicle itself sent (signed, fresh, on a stream the vehicle never received) replayed from any
+    address must not make that address a telemetry peer; the ground station that really talks to it still gets
+    telemetry."""
+    from protocol.pki.mavlink_keys import load_mavlink_key
+    from uav_node.links.mavlink_link import signing_timestamp_now
+
+    sim, swarm, keys = signed
+    vehicle = swarm.addresses[0]
+    gcs_mav = mavlink.MAVLink(None, 255, 190)
+    gcs_mav.signing.secret_key, gcs_mav.signing.link_id = load_mavlink_key(keys, 0), 2
+    gcs_mav.signing.sign_outgoing, gcs_mav.signing.timestamp = True, signing_timestamp_now()
+    gcs, attacker = (socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2))
+    try:
+        for s in (gcs, attacker):
+            s.bind(("127.0.0.1", 0))
+            s.setblocking(False)
+
+        def heartbeat(_s=None) -> None:
+            swarm.service()
+            if time.monotonic() >= next_hb[0]:
+                gcs_mav.signing.timestamp = max(gcs_mav.signing.timestamp, signing_timestamp_now())
+                gcs.sendto(bytes(mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3).pack(gcs_mav)), vehicle)
+                next_hb[0] = time.monotonic() + 0.25
+
+        next_hb = [0.0]
+        sim.run(0.5 * RATE, realtime=True, rate=RATE, on_tick=heartbeat, tick_s=0.02)
+        captured = _datagrams(gcs)
+        assert captured, "the ground station got no telemetry"
+        attacker.sendto(captured[-1], vehicle)  # one authentic vehicle frame, from a new address
+        before = swarm.vehicles[0].link.counters.accepted
+        sim.run(2.0 * RATE, realtime=True, rate=RATE, on_tick=heartbeat, tick_s=0.02)
+        assert _datagrams(attacker) == []  # no telemetry to the replaying address
+        assert len(_datagrams(gcs)) > 10  # the legitimate ground station still streams
+        assert swarm.vehicles[0].link.counters.accepted > before  # its heartbeats are still accepted
+        assert swarm.vehicles[0].link.counters.own >= 1  # the replay was counted as our own frame
+    finally:
+        gcs.close()
+        attacker.close()

@@ -13,7 +13,12 @@ either accepted or dropped and counted in `LinkCounters` under exactly one reaso
   same stream (link id, system id, component id): a replay or a duplicate;
 * ``stale_timestamp``: correctly signed, first frame of a stream, but more than one minute behind
   our own signing clock (an old capture replayed after a restart of the stream);
-* ``unknown``: authentic, but a message id that the common dialect does not define (ignored).
+* ``unknown``: authentic, but a message id that the common dialect does not define (ignored);
+* ``own``: the frame carries this endpoint's own system and component id: our own frame come back (a loop,
+  or a captured frame replayed from another address).  Dropped before it is authenticated or can make
+  its sender a peer, so a replayed vehicle frame never makes the vehicle stream telemetry to its sender.
+  (The pair, not the system id alone: an onboard companion shares its vehicle's system id, with
+  another component id, as MAVLink has it.)
 
 Signing follows https://mavlink.io/en/guide/message_signing.html: the timestamp is 48 bits of
 10 us units since 2015-01-01 UTC.  Ours starts at the wall clock and is raised to the wall clock
@@ -72,6 +77,7 @@ class LinkCounters:
     replayed: int = 0
     stale_timestamp: int = 0
     unknown: int = 0
+    own: int = 0
     sent: int = 0
     send_errors: int = 0
 
@@ -222,6 +228,9 @@ class MavlinkLink:
             msg = self._decoder.decode(bytearray(frame))
         except Exception:  # MAVError, struct.error, ...: whatever the decoder refuses
             c.malformed += 1
+            return None
+        if (msg.get_srcSystem(), msg.get_srcComponent()) == (self.system_id, self.component_id):
+            c.own += 1  # before the signature check and before receive() could make the sender a peer
             return None
         if self.key is not None:
             with self._signing_lock:
