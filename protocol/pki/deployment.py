@@ -94,6 +94,7 @@ import json
 import os
 import re
 import secrets
+import stat
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -363,6 +364,20 @@ def _make_role_cert(
         .sign(ca_key, hashes.SHA256())
     )
     return key, cert
+
+
+def read_private_text(path: Path, error: type[Exception], missing: str) -> str:
+    """The stripped ASCII text of a key file only its owner may access; `error` with a fix-it message otherwise
+    (`missing` when it does not exist)."""
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        raise error(missing) from None
+    if not stat.S_ISREG(st.st_mode):
+        raise error(f"{path} is not a regular file")
+    if st.st_mode & 0o077:
+        raise error(f"{path} is accessible by group or others (mode {stat.S_IMODE(st.st_mode):o}); chmod 600 it")
+    return path.read_bytes().decode("ascii", errors="replace").strip()
 
 
 def write_private_file(path: Path, data: bytes, mode: int) -> None:

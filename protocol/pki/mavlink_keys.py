@@ -27,11 +27,10 @@ import hashlib
 import os
 import re
 import secrets
-import stat
 from dataclasses import dataclass
 from pathlib import Path
 
-from protocol.pki.deployment import write_private_file
+from protocol.pki.deployment import read_private_text, write_private_file
 from protocol.pki.swarm_key import create_swarm_key
 
 MAVLINK_KEY_DIR = "mavlink"
@@ -90,18 +89,9 @@ def create_mavlink_keys(key_dir: Path | str, uav_count: int, *, overwrite: bool 
 def load_mavlink_key(key_dir: Path | str, uav: int) -> bytes:
     """The 32-byte signing secret of UAV `uav` from its key file."""
     path = key_path(key_dir, uav)
-    try:
-        st = path.stat()
-    except FileNotFoundError:
-        raise MavlinkKeyError(
-            f"no MAVLink key for uav-{uav}: {path} is missing (create it with `privswarm keys init` or "
-            f"`python -m protocol.pki.mavlink_keys {key_dir} --uavs N`)") from None
-    if not stat.S_ISREG(st.st_mode):
-        raise MavlinkKeyError(f"{path} is not a regular file")
-    if st.st_mode & 0o077:
-        raise MavlinkKeyError(f"{path} is accessible by group or others (mode {stat.S_IMODE(st.st_mode):o}); "
-                              "chmod 600 it")
-    text = path.read_bytes().decode("ascii", errors="replace").strip()
+    text = read_private_text(path, MavlinkKeyError,
+                             f"no MAVLink key for uav-{uav}: {path} is missing (create it with `privswarm keys init` "
+                             f"or `python -m protocol.pki.mavlink_keys {key_dir} --uavs N`)")
     if not _PASSPHRASE_RE.fullmatch(text):
         raise MavlinkKeyError(f"{path} does not hold a key passphrase (32-128 URL-safe base64 characters)")
     return key_from_passphrase(text)

@@ -24,11 +24,10 @@ import binascii
 import os
 import re
 import secrets
-import stat
 from dataclasses import dataclass
 from pathlib import Path
 
-from protocol.pki.deployment import write_private_file
+from protocol.pki.deployment import read_private_text, write_private_file
 
 SWARM_KEY_DIR = "swarm"
 SWARM_KEY_FILE = "swarm.key"
@@ -65,18 +64,9 @@ def create_swarm_key(key_dir: Path | str, *, overwrite: bool = False) -> SwarmKe
 def load_swarm_key(key_dir: Path | str) -> bytes:
     """The 32-byte swarm key from its file."""
     path = swarm_key_path(key_dir)
-    try:
-        st = path.stat()
-    except FileNotFoundError:
-        raise SwarmKeyError(
-            f"no swarm key: {path} is missing (create it with `privswarm keys init` or "
-            f"`python -m protocol.pki.swarm_key {key_dir}`, and give the same file to every UAV)") from None
-    if not stat.S_ISREG(st.st_mode):
-        raise SwarmKeyError(f"{path} is not a regular file")
-    if st.st_mode & 0o077:
-        raise SwarmKeyError(f"{path} is accessible by group or others (mode {stat.S_IMODE(st.st_mode):o}); "
-                            "chmod 600 it")
-    text = path.read_bytes().decode("ascii", errors="replace").strip()
+    text = read_private_text(path, SwarmKeyError,
+                             f"no swarm key: {path} is missing (create it with `privswarm keys init` or "
+                             f"`python -m protocol.pki.swarm_key {key_dir}`, and give the same file to every UAV)")
     if not _KEY_RE.fullmatch(text):
         raise SwarmKeyError(f"{path} does not hold a swarm key (43 URL-safe base64 characters)")
     try:
