@@ -5,33 +5,25 @@ from __future__ import annotations
 
 import pytest
 import torch
-from transformers import GPT2Config, GPT2LMHeadModel
 
-from parties.weights import share_model
 from tests.harness.daemons import Daemons, warm_client
+from tests.parties.conftest import TINY_VOCAB, tiny_shared_model
 from uav_node.links.mpc_client import MpcRequestError, generate
 
 pytestmark = pytest.mark.timeout(300)
-VOCAB = 64
+VOCAB = TINY_VOCAB
 
 
 @pytest.fixture(scope="module")
 def model_and_daemons(tmp_path_factory):
     root = tmp_path_factory.mktemp("gpt2-daemons")
-    torch.manual_seed(3)
-    cfg = GPT2Config(n_layer=1, n_embd=32, n_head=2, vocab_size=VOCAB, n_positions=32, initializer_range=0.2)
-    model = GPT2LMHeadModel(cfg).eval()
-    model.save_pretrained(root / "model", safe_serialization=True)
-    share_model(root / "model", root / "shares")
+    model = tiny_shared_model(root)
     config = root / "daemon.json"
     config.write_text('{"batch_window_s": 1.0}')  # wide enough that two concurrent UAV requests share a batch
-    d = Daemons(root, uavs=2, serve_ops_to_uavs=True,  # warm_client's ops.mul
-                extra_args=("--model-shares", str(root / "shares"), "--config", str(config)))
-    try:
+    with Daemons(root, uavs=2, serve_ops_to_uavs=True,  # warm_client's ops.mul
+                 extra_args=("--model-shares", str(root / "shares"), "--config", str(config))) as d:
         d.start()
         yield model, d
-    finally:
-        d.close()
 
 
 def _greedy(model, ids: list[int], n: int) -> list[int]:

@@ -16,17 +16,16 @@ import time
 
 import pytest
 import torch
-from transformers import GPT2Config, GPT2LMHeadModel
 
 from parties.daemon import REQUEST_LINK_SLACK, DaemonConfig
-from parties.weights import share_model
 from protocol.mpc.ring import decode, encode
 from protocol.net import messages
 from tests.harness.daemons import Daemons, RawClient, error_reasons, make_request, reconstruct, warm_client
+from tests.parties.conftest import TINY_VOCAB, tiny_shared_model
 from uav_node.links.mpc_client import MpcRequestError, generate
 
 pytestmark = pytest.mark.timeout(240)
-VOCAB = 64
+VOCAB = TINY_VOCAB
 AT_ONCE_S = 3.0
 """A refusal is sent on receipt: well within this (a served op or a scheduling deadline takes longer)."""
 
@@ -34,27 +33,18 @@ AT_ONCE_S = 3.0
 @pytest.fixture(scope="module")
 def strict(tmp_path_factory):
     root = tmp_path_factory.mktemp("strict")
-    torch.manual_seed(3)
-    cfg = GPT2Config(n_layer=1, n_embd=32, n_head=2, vocab_size=VOCAB, n_positions=32, initializer_range=0.2)
-    GPT2LMHeadModel(cfg).eval().save_pretrained(root / "model", safe_serialization=True)
-    share_model(root / "model", root / "shares")
-    d = Daemons(root, uavs=2, extra_args=("--model-shares", str(root / "shares")))
-    try:
+    tiny_shared_model(root)
+    with Daemons(root, uavs=2, extra_args=("--model-shares", str(root / "shares"))) as d:
         d.start()
         yield d
-    finally:
-        d.close()
 
 
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory):
-    d = Daemons(tmp_path_factory.mktemp("bench"), uavs=2, serve_ops_to_uavs=True)
-    try:
+    with Daemons(tmp_path_factory.mktemp("bench"), uavs=2, serve_ops_to_uavs=True) as d:
         d.start()
         warm_client(d)
         yield d
-    finally:
-        d.close()
 
 
 def _x(n: int = 8) -> torch.Tensor:
