@@ -382,7 +382,11 @@ class PartyDaemon:
     def _drop_pending(self, reason: str) -> None:
         """Fail every request waiting here: the leader's run or reject orders for them may have been lost with
         the link, and a request no order reaches would wait here for ever, counted against its client's
-        max_pending_per_client."""
+        max_pending_per_client.  At the leader they are withdrawn from its schedule instead, so the rejection
+        reaches the other parties and the clients the usual way and no batch is scheduled with them."""
+        if self._scheduler is not None:
+            self._scheduler.withdraw(list(self._pending), reason)
+            return
         for rid, (header, _) in list(self._pending.items()):
             log.warning(_kv(event="request_rejected", client=header.client, request=rid[:16], reason=reason))
             self._send_error(header.client, rid, reason)

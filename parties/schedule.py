@@ -68,6 +68,15 @@ class Scheduler:
         self._done.add(request_id)
         self._rejected.append((request_id, reason))
 
+    def withdraw(self, request_ids, reason: str) -> None:
+        """Reject these requests if they have not run yet (the leader lost the parts it held of them)."""
+        for request_id in request_ids:
+            if request_id in self._done:
+                continue
+            self._pending.pop(request_id, None)
+            self._ready.pop(request_id, None)
+            self._reject(request_id, reason)
+
     def expire(self, now: float | None = None) -> None:
         now = time.monotonic() if now is None else now
         for request_id, entry in list(self._pending.items()):

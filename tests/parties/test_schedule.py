@@ -110,3 +110,16 @@ def test_a_late_part_of_a_request_already_rejected_or_run_is_rejected_again():
     assert s.next_batch() == ["ran"]
     s.note(1, "ran", "d")
     assert [rid for rid, _ in s.take_rejections()] == ["ran"] and s.next_batch() == []
+
+
+def test_a_withdrawn_request_is_rejected_and_never_scheduled():
+    s = Scheduler(max_batch=4)
+    for p in range(3):
+        s.note(p, "a", "d", now=0.0)
+        s.note(p, "b", "d", now=0.0)
+    s.note(0, "c", "d", now=0.0)  # not ready yet: only the leader's part
+    s.withdraw(["a", "c"], "the leader relinked")
+    assert sorted(rid for rid, _ in s.take_rejections()) == ["a", "c"]
+    assert s.next_batch(now=10.0) == ["b"]
+    s.withdraw(["b"], "too late")  # already run: nothing to reject
+    assert s.take_rejections() == []
