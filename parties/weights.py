@@ -48,6 +48,7 @@ from protocol.mpc.shares import AShare
 
 if TYPE_CHECKING:
     from parties.gpt2 import GPT2Shape
+    from parties.lean_model import LeanConfig
     from protocol.mpc.party import Party
 
 FORMAT = "privswarm-gpt2-shares"
@@ -59,6 +60,9 @@ SAFETENSORS_INDEX_FILE = "model.safetensors.index.json"
 PARTY_FILE_MODE = 0o600
 NUM_PARTIES = 3
 TIED_HEAD = "lm_head.weight"
+LEAN_FAMILY = "lean"
+LEAN_NO_EPSILON = 1.0
+"""The lean model has no LayerNorm; its config's (unused) epsilon field holds this placeholder."""
 
 _HASH_DOMAIN = b"privswarm/gpt2-model-hash/v1\n"
 _PICKLE_CHECKPOINTS = ("pytorch_model.bin", "pytorch_model.bin.index.json", "model.pt", "tf_model.h5",
@@ -89,14 +93,45 @@ class ModelConfig(BaseModel):
     layer_norm_epsilon: float
     activation_function: str
     tied: bool
+    family: str | None = None
+    """None: a GPT-2 (parties.gpt2); LEAN_FAMILY: the MPC-lean command model (parties.lean). Left out of the
+    canonical form when None, so a GPT-2's model hash is what it was before the lean family existed."""
+    n_slots: int | None = None
+    """Lean only: the output slots after the prompt (the command encoding's longest command)."""
+    n_out: int | None = None
+    """Lean only: the head's outputs (the command encoding's vocabulary)."""
+
+    @property
+    def is_lean(self) -> bool:
+        return self.family == LEAN_FAMILY
 
     def gpt2_shape(self) -> GPT2Shape:
         from parties.gpt2 import GPT2Shape
 
+        if self.is_lean:
+            raise WeightError("this is a lean command model, not a GPT-2")
         return GPT2Shape.from_hf(self)
 
+    def lean_config(self) -> LeanConfig:
+        from parties.lean_model import LeanConfig
+
+        if not self.is_lean:
+            raise WeightError("this is a GPT-2, not a lean command model")
+        return LeanConfig(vocab_size=self.vocab_size, n_positions=self.n_positions, n_layer=self.n_layer,
+                          n_embd=self.n_embd, n_head=self.n_head, n_inner=self.n_inner, n_slots=self.n_slots,
+                          n_out=self.n_out)
+
+    def canonical(self) -> dict:
+        return self.model_dump(exclude_none=True)
+
     def canonical_json(self) -> bytes:
-        return json.dumps(self.model_dump(), sort_keys=True, separators=(",", ":")).encode()
+        return json.dumps(self.canonical(), sort_keys=True, separators=(",", ":")).encode()
+
+    @classmethod
+    def from_lean(cls, cfg: LeanConfig) -> ModelConfig:
+        return cls(n_layer=cfg.n_layer, n_embd=cfg.n_embd, n_head=cfg.n_head, vocab_size=cfg.vocab_size,
+                   n_positions=cfg.n_positions, n_inner=cfg.n_inner, layer_norm_epsilon=LEAN_NO_EPSILON,
+                   activation_function="relu", tied=False, family=LEAN_FAMILY, n_slots=cfg.n_slots, n_out=cfg.n_out)
 
 
 class FixedPoint(BaseModel):
@@ -149,8 +184,8 @@ class Manifest(BaseModel):
 
     def digest(self) -> str:
         """SHA-256 of the canonical manifest JSON (covers the party files' hashes)."""
-        return hashlib.sha256(json.dumps(self.model_dump(), sort_keys=True, separators=(",", ":")).encode()
-                              ).hexdigest()
+        return hashlib.sha256(json.dumps(self.model_dump(exclude_none=True), sort_keys=True,
+                                         separators=(",", ":")).encode()).hexdigest()
 
     def parameters(self) -> str:
         """A string for `Party(parameters=...)`: the three parties must hold the same sharing of the same model."""
@@ -170,7 +205,12 @@ def party_components(party: int) -> tuple[int, int]:
 
 
 def expected_weights(config: ModelConfig) -> list[tuple[str, tuple[int, ...]]]:
-    """The weights of a GPT2LMHeadModel with this config, in state-dict order, with their shapes."""
+    """The weights of a GPT2LMHeadModel with this config, in state-dict order, with their shapes (for a lean
+    command model, parties.lean_model.expected_weights)."""
+    if config.is_lean:
+        from parties.lean_model import expected_weights as lean_weights
+
+        return lean_weights(config.lean_config())
     d, inner = config.n_embd, config.n_inner
     specs: list[tuple[str, tuple[int, ...]]] = [
         ("transformer.wte.weight", (config.vocab_size, d)),
@@ -198,6 +238,17 @@ def _check_config_values(config: ModelConfig, where: str) -> None:
             raise WeightError(f"{where}: {key} must be a positive integer, got {getattr(config, key)}")
     if config.n_embd % config.n_head:
         raise WeightError(f"{where}: n_embd={config.n_embd} is not a multiple of n_head={config.n_head}")
+    if config.family not in (None, LEAN_FAMILY):
+        raise WeightError(f"{where}: model family {config.family!r} is not known")
+    if config.is_lean:
+        if not (isinstance(config.n_slots, int) and config.n_slots >= 1 and isinstance(config.n_out, int)
+                and config.n_out >= 2):
+            raise WeightError(f"{where}: a lean model needs n_slots >= 1 and n_out >= 2")
+        if config.n_slots >= config.n_positions:
+            raise WeightError(f"{where}: {config.n_slots} slots leave no position for a prompt")
+        return
+    if config.n_slots is not None or config.n_out is not None:
+        raise WeightError(f"{where}: n_slots and n_out belong to a lean model")
     if not config.layer_norm_epsilon > 0:
         raise WeightError(f"{where}: layer_norm_epsilon must be positive, got {config.layer_norm_epsilon}")
 
@@ -372,6 +423,57 @@ class _Checkpoint:
                                   f"{exc}") from None
 
 
+def _is_lean_dir(model_dir: Path) -> bool:
+    from parties.lean_model import is_lean_dir
+
+    return is_lean_dir(model_dir)
+
+
+class _LeanCheckpoint:
+    """A lean command model directory (parties.lean_model.save): config.json and model.safetensors, checked."""
+
+    def __init__(self, model_dir: str | os.PathLike) -> None:
+        from safetensors import SafetensorError, safe_open
+
+        from parties.lean_model import WEIGHTS_FILE, LeanConfig
+
+        self.model_dir = Path(model_dir)
+        try:
+            cfg = LeanConfig.load(self.model_dir)
+        except (OSError, ValueError, TypeError) as exc:
+            raise WeightError(f"{self.model_dir}: cannot read the lean model's config: {exc}") from None
+        self.config = ModelConfig.from_lean(cfg)
+        _check_config_values(self.config, str(self.model_dir / CONFIG_FILE))
+        self.specs = expected_weights(self.config)
+        path = self.model_dir / WEIGHTS_FILE
+        try:
+            self._handle = safe_open(str(path), framework="pt")
+        except (SafetensorError, OSError) as exc:
+            raise WeightError(f"{path}: not a readable safetensors file: {exc}") from None
+        names = set(self._handle.keys())
+        expected = dict(self.specs)
+        if names != set(expected):
+            odd = sorted(names ^ set(expected))
+            raise WeightError(f"{path}: tensors {', '.join(odd[:5])} do not match the config's weights")
+        for name, shape in self.specs:
+            sl = self._handle.get_slice(name)
+            if tuple(sl.get_shape()) != shape or sl.get_dtype() not in _FLOAT_DTYPES:
+                raise WeightError(f"{path}: {name} is {sl.get_dtype()} {tuple(sl.get_shape())}, the config implies "
+                                  f"a float tensor of shape {shape}")
+
+    def get(self, name: str) -> torch.Tensor:
+        return self._handle.get_tensor(name).to(torch.float64)
+
+    def encoded(self, frac: int) -> Iterator[tuple[str, torch.Tensor]]:
+        for name, _ in self.specs:
+            w = self.get(name)
+            try:
+                yield name, encode(w, frac)
+            except ValueError as exc:
+                raise WeightError(f"weight {name} cannot be encoded (max |w| = {float(w.abs().max()):.4g}): "
+                                  f"{exc}") from None
+
+
 def load_hf_gpt2(model_dir: str | os.PathLike) -> tuple[ModelConfig, dict[str, torch.Tensor]]:
     """Read a Hugging Face GPT2LMHeadModel directory: its config and its weights as float64.
 
@@ -385,6 +487,9 @@ def load_hf_gpt2(model_dir: str | os.PathLike) -> tuple[ModelConfig, dict[str, t
 
 def public_weights(model_dir: str | os.PathLike) -> dict[str, torch.Tensor]:
     """The weights for the public-weights mode (every party holds the plaintext model)."""
+    if _is_lean_dir(Path(model_dir)):
+        ckpt = _LeanCheckpoint(model_dir)
+        return {name: ckpt.get(name) for name, _ in ckpt.specs}
     return load_hf_gpt2(model_dir)[1]
 
 
@@ -398,7 +503,7 @@ def model_hash(config: ModelConfig, encoded: Iterable[tuple[str, torch.Tensor]] 
     specs = expected_weights(config)
     pairs = iter([(n, encoded.get(n)) for n, _ in specs] if isinstance(encoded, dict) else encoded)
     h = hashlib.sha256(_HASH_DOMAIN)
-    head = json.dumps({"config": config.model_dump(), "ring_bits": RING_BITS, "frac_bits": frac},
+    head = json.dumps({"config": config.canonical(), "ring_bits": RING_BITS, "frac_bits": frac},
                       sort_keys=True, separators=(",", ":")).encode()
     h.update(struct.pack("<Q", len(head)) + head)
     for name, shape in specs:
@@ -434,8 +539,8 @@ def _create_private(path: Path) -> tuple[int, Path]:
     raise WeightError(f"could not create a temporary file next to {path}")  # pragma: no cover
 
 
-def _write_party_file(path: Path, ckpt: _Checkpoint, frac: int, party: int, seeds: tuple[bytes, bytes],
-                      metadata: dict[str, str]) -> tuple[Path, str, int]:
+def _write_party_file(path: Path, ckpt: _Checkpoint | _LeanCheckpoint, frac: int, party: int,
+                      seeds: tuple[bytes, bytes], metadata: dict[str, str]) -> tuple[Path, str, int]:
     """Stream party `party`'s two components of every weight into a safetensors file; returns (tmp, sha256, size).
 
     The components are regenerated from the two seeds in the same order on every
@@ -486,7 +591,7 @@ def share_model(model_dir: str | os.PathLike, out_dir: str | os.PathLike, frac: 
     """
     if not isinstance(frac, int) or isinstance(frac, bool) or not 0 <= frac < TRUNC_SAFE_BITS - 1:
         raise WeightError(f"frac bits must be an integer in 0..{TRUNC_SAFE_BITS - 2}, got {frac!r}")
-    ckpt = _Checkpoint(model_dir)
+    ckpt = _LeanCheckpoint(model_dir) if _is_lean_dir(Path(model_dir)) else _Checkpoint(model_dir)
     digest = model_hash(ckpt.config, ckpt.encoded(frac), frac)  # also refuses out-of-range weights
 
     out = Path(out_dir)
@@ -525,7 +630,7 @@ def share_model(model_dir: str | os.PathLike, out_dir: str | os.PathLike, frac: 
             os.replace(tmp, path)
         written = []
         tmp_manifest = out / f".{MANIFEST_FILE}.{secrets.token_hex(8)}.tmp"
-        tmp_manifest.write_text(manifest.model_dump_json(indent=2) + "\n", encoding="utf-8")
+        tmp_manifest.write_text(manifest.model_dump_json(indent=2, exclude_none=True) + "\n", encoding="utf-8")
         os.replace(tmp_manifest, out / MANIFEST_FILE)
     finally:
         for tmp, _ in written:

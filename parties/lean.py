@@ -1,0 +1,166 @@
+"""The MPC-lean command model (parties.lean_model) evaluated on secret shares, in one pass.
+
+Every request of a model runs the same computation: embed the secret one-hot prompt, append the model's public slot
+positions, run the blocks and read the slots' logits, then one secure argmax per slot. The parties never open
+anything: the shared token ids go back to the UAV, which alone reconstructs them and renders the command. What is
+public is the prompt's length (the batch's shapes) and the model.
+
+Rounds (the README's protocol table): the embedding's one-hot product 1; per block a linear map with its truncation
+2 each (four of them), the scores' product with the public 1/L folded into its truncation 2, the attention's and the
+MLP's ReLU 10 each, the weights-times-values product 2: 32 per block; the head 2; the argmax over the head's
+outputs by the tournament's cost model.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import torch
+
+from parties.lean_model import ATTN_SCALE_BITS, LeanConfig, layout
+from protocol.mpc import arith, compare
+from protocol.mpc.arith import RightLimbCache
+from protocol.mpc.errors import ProtocolError
+from protocol.mpc.party import Party
+from protocol.mpc.ring import RING_DTYPE, encode
+from protocol.mpc.shares import AShare, cat
+
+Weight = AShare | torch.Tensor
+
+RIGHT_OPERANDS = (".weight",)
+"""Every exported matrix is a matmul's right operand; the wte one-hot product included."""
+
+
+def length_multipliers(lengths: list[int], total: int, n_slots: int) -> torch.Tensor:
+    """The public integers round(2^K / L) for every query (B, S): the scores' truncation then drops K more bits."""
+    _, _, inv_len = layout(lengths, total, n_slots)
+    return torch.round(inv_len * 2.0**ATTN_SCALE_BITS).to(RING_DTYPE)
+
+
+def relu_attention_weights(q: AShare, k: AShare, mult: torch.Tensor, mask: torch.Tensor) -> AShare:
+    """ReLU(q k^T) * mult / 2^ATTN_SCALE_BITS where `mask` (bool, broadcast over the scores) is True, else 0.
+
+    q (..., Tq, d) and k (..., Tk, d) share a scale F; mult (..., Tq) holds public integers (round(2^K / L) for the
+    lean model). The product is not truncated on its own: times the integer it is truncated once by F + K (2 rounds),
+    then ReLU (10 rounds). Within one ulp of the exact value before the ReLU, which is exact; needs
+    |q k^T| * mult * 2^(2F) < 2^62 (protocol.mpc.ring.TRUNC_SAFE_BITS)."""
+    party = q.party
+    with party.label("scores"):
+        z = arith.additive_matmul(q, k.transpose(-1, -2)) * mult[..., None]
+        scores = arith.truncate_additive(party, z, k.frac + ATTN_SCALE_BITS, q.frac)
+    weights = compare.relu(scores)
+    keep = mask.to(RING_DTYPE)
+    return AShare(party, weights.a * keep, weights.b * keep, weights.frac)
+
+
+@dataclass
+class SecureLean:
+    party: Party
+    cfg: LeanConfig
+    weights: dict[str, Weight]
+    limb_cache: RightLimbCache | None = field(default=None, repr=False)
+    timings: list[tuple[str, float]] = field(default_factory=list, repr=False)
+    """(phase, seconds) of the last generate(): one "forward" entry (prompt to the slots' tokens)."""
+    step_rounds: list[tuple[str, int]] = field(default_factory=list, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.limb_cache is None:
+            self.limb_cache = RightLimbCache()
+        for name, w in self.weights.items():
+            if isinstance(w, AShare) and name.endswith(RIGHT_OPERANDS) and w.dim() == 2:
+                self.limb_cache.attach(name, w)
+
+    def w(self, name: str) -> Weight:
+        try:
+            return self.weights[name]
+        except KeyError:
+            raise ProtocolError(f"model weights lack '{name}'") from None
+
+    @property
+    def frac(self) -> int:
+        return arith.frac_of(self.w("wte"))
+
+    def embed(self, onehot: AShare, positions: torch.Tensor) -> AShare:
+        """The prompt's one-hot (B, P, V) at frac 0 times wte, then the slots; plus the public positions' rows."""
+        with self.party.label("embedding"):
+            wte = self.w("wte")
+            if isinstance(wte, AShare):
+                tok = arith.matmul(onehot, wte)  # frac 0 x frac F: one resharing, no truncation
+            else:
+                table = encode(wte.to(torch.float64), self.frac)
+                tok = AShare(self.party, onehot.a @ table, onehot.b @ table, onehot.frac + self.frac)
+            tok = tok if tok.frac == self.frac else arith.rescale(tok, self.frac)
+            slots = arith.operand(self.w("slots"))
+            bsz = onehot.shape[0]
+            if isinstance(slots, AShare):
+                slots = slots.unsqueeze(0).expand(bsz, -1, -1)
+                x = cat([tok, slots], dim=1)
+            else:
+                x = cat([tok, _public(self.party, slots.unsqueeze(0).expand(bsz, -1, -1), self.frac)], dim=1)
+            return x + arith.operand(self.w("wpe")[positions])
+
+    def _attention(self, i: int, x: AShare, mask: torch.Tensor, mult: torch.Tensor, queries: int | None) -> AShare:
+        """x + proj(ReLU(q k^T / L) v), the 1/sqrt(d_h) already in the query columns; `queries`: only the last ones."""
+        c = self.cfg
+        p = f"h.{i}."
+        bsz, s, d = x.shape
+        with self.party.label("attention"):
+            qkv = arith.linear(x, self.w(p + "attn.weight"), self.w(p + "attn.bias"))
+            q, k, v = qkv[..., :d], qkv[..., d:2 * d], qkv[..., 2 * d:]
+            if queries is not None:
+                x, q, mask, mult = x[:, -queries:], q[:, -queries:], mask[:, -queries:], mult[:, -queries:]
+            n_q = q.shape[1]
+            q = q.reshape(bsz, n_q, c.n_head, c.head_dim).permute(0, 2, 1, 3)
+            k = k.reshape(bsz, s, c.n_head, c.head_dim).permute(0, 2, 1, 3)
+            v = v.reshape(bsz, s, c.n_head, c.head_dim).permute(0, 2, 1, 3)
+            weights = relu_attention_weights(q, k, mult[:, None, :], mask[:, None])
+            ctx = arith.matmul(weights, v).permute(0, 2, 1, 3).reshape(bsz, n_q, d)
+            return x + arith.linear(ctx, self.w(p + "proj.weight"), self.w(p + "proj.bias"))
+
+    def _mlp(self, i: int, x: AShare) -> AShare:
+        p = f"h.{i}."
+        with self.party.label("mlp"):
+            hidden = compare.relu(arith.linear(x, self.w(p + "fc.weight"), self.w(p + "fc.bias")))
+            return x + arith.linear(hidden, self.w(p + "out.weight"), self.w(p + "out.bias"))
+
+    def logits(self, onehot: AShare, lengths: list[int]) -> AShare:
+        """The slots' logits (B, n_slots, n_out) of left-padded prompts (B, P, V)."""
+        bsz, total, vocab = onehot.shape
+        if len(lengths) != bsz:
+            raise ProtocolError(f"{len(lengths)} prompt lengths for a batch of {bsz} prompts")
+        if vocab != self.cfg.vocab_size:
+            raise ProtocolError(f"prompt one-hot has {vocab} columns, the model's vocabulary {self.cfg.vocab_size}")
+        if any(n < 1 or n > total for n in lengths):
+            raise ProtocolError(f"prompt lengths {lengths} must be in 1..{total}")
+        if total + self.cfg.n_slots > self.cfg.n_positions:
+            raise ProtocolError(f"a prompt of {total} tokens and {self.cfg.n_slots} slots exceed "
+                                f"{self.cfg.n_positions} positions")
+        positions, mask, _ = layout(lengths, total, self.cfg.n_slots)
+        mult = length_multipliers(lengths, total, self.cfg.n_slots)
+        x = self.embed(onehot, positions)
+        last = self.cfg.n_layer - 1
+        for i in range(self.cfg.n_layer):
+            x = self._attention(i, x, mask, mult, self.cfg.n_slots if i == last else None)
+            x = self._mlp(i, x)
+        with self.party.label("lm_head"):
+            return arith.linear(x, self.w("head.weight"), self.w("head.bias"))
+
+    def generate(self, onehot: AShare, lengths: list[int]) -> AShare:
+        """Shared token ids (B, n_slots) at frac 0: every slot's argmax, for every request the same pass."""
+        started, rounds = time.perf_counter(), self.party.meter.total.rounds
+        with self.party.label("forward"):
+            logits = self.logits(onehot, lengths)
+            with self.party.label("argmax"):
+                hot = compare.argmax(logits, dim=-1)  # (B, n_slots, n_out), frac 0
+        index = torch.arange(self.cfg.n_out, dtype=RING_DTYPE)
+        ids = AShare(self.party, (hot.a * index).sum(-1), (hot.b * index).sum(-1), 0)
+        self.timings = [("forward", time.perf_counter() - started)]
+        self.step_rounds = [("forward", self.party.meter.total.rounds - rounds)]
+        return ids
+
+
+def _public(party: Party, value: torch.Tensor, frac: int) -> AShare:
+    from protocol.mpc.shares import public_share
+
+    return public_share(party, value.to(torch.float64), frac)

@@ -1,0 +1,195 @@
+"""The secure MPC-lean model (parties/lean.py) against its float mirror (parties/lean_model.py) on the same weights.
+
+Models are small and randomly initialised (seeded), wide enough that the slots' argmax is not a near-tie; prompts of
+different lengths run as one left-padded batch whose padding is random tokens, which must not change anything.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from parties.lean import SecureLean
+from parties.lean_model import LeanCommandModel, LeanConfig, layout, length_scale
+from protocol.mpc import io
+from protocol.mpc.ring import decode
+from protocol.mpc.runner import run_local
+
+torch.set_num_threads(1)
+
+TIMEOUT_S = 300.0
+LOGIT_REL_BOUND = 1e-4
+"""Fixed-point error of the slots' logits relative to the largest |logit| (18 fractional bits: each truncation is
+within one ulp, 3.8e-6, and these weights are wide, so the errors grow through the blocks); measured 2e-5."""
+
+
+def tiny(seed: int = 0, **kw) -> LeanCommandModel:
+    cfg = LeanConfig(**{"vocab_size": 40, "n_positions": 32, "n_layer": 2, "n_embd": 32, "n_head": 2, "n_inner": 64,
+                        "n_slots": 4, "n_out": 12, **kw})
+    torch.manual_seed(seed)
+    m = LeanCommandModel(cfg)
+    with torch.no_grad():
+        for p in m.parameters():
+            p.normal_(0.0, 0.3)
+        for blk in m.blocks:
+            blk.scale_1.fill_(1.0)
+            blk.scale_2.fill_(0.5)
+        m.scale_f.fill_(1.0)
+    return m.double().eval()
+
+
+def padded_prompts(lengths: list[int], vocab: int, seed: int) -> tuple[torch.Tensor, list[int]]:
+    g = torch.Generator().manual_seed(seed)
+    return torch.randint(0, vocab, (len(lengths), max(lengths)), generator=g), lengths
+
+
+def plain_logits(model: LeanCommandModel, ids: torch.Tensor, lengths: list[int]) -> torch.Tensor:
+    """Each prompt alone, unpadded: padding must not matter to the secure batch."""
+    rows = []
+    for i, n in enumerate(lengths):
+        rows.append(model(ids[i:i + 1, ids.shape[1] - n:], [n])[0])
+    return torch.stack(rows)
+
+
+def secure_run(model: LeanCommandModel, ids: torch.Tensor, lengths: list[int], body):
+    state = {k: v.double() for k, v in model.export_state().items()}
+    vocab = model.cfg.vocab_size
+
+    def prog(p):
+        w = {k: io.share_from_party(p, 0, v, v.shape) for k, v in state.items()}
+        onehot = F.one_hot(ids, vocab).to(torch.int64)
+        x = io.share_from_party(p, 1, onehot, onehot.shape, frac=0)
+        return body(SecureLean(p, model.cfg, w), x, p)
+
+    return run_local(prog, timeout_s=TIMEOUT_S)
+
+
+def test_length_scale_is_the_quantised_reciprocal():
+    lengths = torch.arange(1, 200)
+    got = length_scale(lengths)
+    assert torch.all((got - 1.0 / lengths).abs() <= 2.0**-13)
+    assert float(got[0]) == 1.0 and float(got[3]) == 0.25
+
+
+def test_layout_counts_only_real_keys():
+    positions, mask, inv_len = layout([3, 1], 3, 2)
+    assert positions[1].tolist() == [0, 0, 0, 1, 2]
+    assert mask[1].sum(-1).tolist() == [0, 0, 1, 2, 3]
+    assert mask[0].sum(-1).tolist() == [1, 2, 3, 4, 5]
+    assert float(inv_len[0, 4]) == pytest.approx(0.2, abs=2**-13)
+
+
+def test_export_round_trips_the_float_model():
+    m = tiny(1)
+    ids, lengths = padded_prompts([5, 3], m.cfg.vocab_size, 1)
+    before = m(ids, lengths)
+    clone = LeanCommandModel(m.cfg).double()
+    clone.load_exported({k: v.double() for k, v in m.export_state().items()})
+    assert torch.allclose(clone(ids, lengths), before, atol=1e-4)
+
+
+def test_secure_logits_match_the_float_mirror():
+    m = tiny(2)
+    ids, lengths = padded_prompts([7, 4, 1], m.cfg.vocab_size, 2)
+    with torch.no_grad():
+        want = plain_logits(m, ids, lengths)
+
+    def body(sm, x, p):
+        return decode(io.reveal(sm.logits(x, lengths)), sm.frac)
+
+    got = secure_run(m, ids, lengths, body)[0]
+    err, top = float((got - want).abs().max()), float(want.abs().max())
+    print(f"max abs logit error {err:.2e} (|logit| up to {top:.2f})")
+    assert err <= LOGIT_REL_BOUND * top
+
+
+def test_secure_tokens_equal_plaintext_argmax_and_rounds_do_not_depend_on_the_prompt():
+    m = tiny(3)
+    ids, lengths = padded_prompts([6, 6], m.cfg.vocab_size, 3)
+    other, _ = padded_prompts([6, 6], m.cfg.vocab_size, 33)
+    want = plain_logits(m, ids, lengths).argmax(-1)
+
+    def body(sm, x, p):
+        before = p.meter.total.rounds
+        tokens = io.reveal(sm.generate(x, lengths))
+        return tokens, p.meter.total.rounds - before
+
+    results = secure_run(m, ids, lengths, body)
+    tokens, rounds = results[0]
+    assert torch.equal(tokens, want)
+    assert rounds == secure_run(m, other, lengths, body)[0][1]
+    print(f"rounds for {m.cfg.n_layer} blocks: {rounds}")
+
+
+def test_share_model_splits_a_lean_directory_and_the_parties_rebuild_it(tmp_path):
+    from parties import lean_model
+    from parties.weights import load_party_shares, read_manifest, share_model
+    from protocol.mpc.ring import encode
+
+    m = tiny(4).float()
+    lean_model.save(m, tmp_path / "model")
+    manifest = share_model(tmp_path / "model", tmp_path / "shares")
+    assert manifest.config.is_lean and read_manifest(tmp_path / "shares").config.lean_config() == m.cfg
+    parts = [load_party_shares(tmp_path / "shares", i)[1] for i in range(3)]
+    for name, w in m.export_state().items():
+        # party i holds components i and i+1: components 0, 1 (party 0) and 2 (party 1's second) sum to the weight
+        total = parts[0][name][0] + parts[0][name][1] + parts[1][name][1]
+        assert torch.equal(total, encode(w.double()))
+
+
+def test_a_lean_model_directory_with_other_weights_is_refused(tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    from parties import lean_model
+    from parties.weights import WeightError, share_model
+
+    lean_model.save(tiny(5).float(), tmp_path / "model")
+    state = load_file(str(tmp_path / "model" / lean_model.WEIGHTS_FILE))
+    state["extra"] = torch.zeros(3)
+    save_file(state, str(tmp_path / "model" / lean_model.WEIGHTS_FILE))
+    with pytest.raises(WeightError, match="do not match"):
+        share_model(tmp_path / "model", tmp_path / "shares")
+
+
+def test_command_benchmark_reports_the_issue_keys_and_matches_plaintext(tmp_path):
+    from parties import lean_model
+    from parties.bench.command import run_command_benchmark
+
+    lean_model.save(tiny(6).float(), tmp_path / "model")
+    report = run_command_benchmark(tmp_path / "model", prompt_len=9, batch=2, parties="inprocess",
+                                   json_path=tmp_path / "gpt2.json")
+    for key in ("rounds_prefill", "rounds_per_decode_step", "decode_steps", "rounds_per_command",
+                "bytes_per_command", "wall_s_per_command", "machine"):
+        assert key in report
+    assert report["tokens_match_plaintext"]
+    assert report["decode_steps"] == 0 and report["rounds_per_command"] == report["rounds_prefill"] > 0
+    assert (tmp_path / "gpt2.json").is_file()
+
+
+def test_relu_attention_weights_are_within_an_ulp_of_float64():
+    """The one new secure op: the scores times a public integer, truncated once, ReLU, masked."""
+    from parties.lean import relu_attention_weights
+    from parties.lean_model import ATTN_SCALE_BITS
+    from protocol.mpc.ring import FRAC_BITS
+
+    g = torch.Generator().manual_seed(9)
+    q = torch.randn(2, 3, 5, 16, generator=g, dtype=torch.float64) * 2
+    k = torch.randn(2, 3, 7, 16, generator=g, dtype=torch.float64) * 2
+    lengths = torch.randint(1, 120, (2, 1, 5), generator=g)
+    mult = torch.round(2.0**ATTN_SCALE_BITS / lengths).to(torch.int64)
+    mask = torch.rand(2, 1, 5, 7, generator=g) > 0.3
+    want = torch.relu(q @ k.transpose(-1, -2) * mult[..., None] / 2.0**ATTN_SCALE_BITS) * mask
+
+    def prog(p):
+        qs = io.share_from_party(p, 0, q, q.shape)
+        ks = io.share_from_party(p, 1, k, k.shape)
+        return decode(io.reveal(relu_attention_weights(qs, ks, mult, mask)), FRAC_BITS)
+
+    got = run_local(prog)[0]
+    ulp = 2.0**-FRAC_BITS
+    # q and k are encoded (each within half an ulp), so their product is off by about |q| + |k| half-ulps as well
+    bound = ulp + 0.5 * ulp * float((q.abs().sum(-1, keepdim=True) + k.abs().sum(-1)[..., None, :]).max()) * \
+        float(mult.max()) / 2.0**ATTN_SCALE_BITS
+    assert float((got - want).abs().max()) <= bound
+    assert torch.equal(got[~mask.expand_as(got)], torch.zeros_like(got[~mask.expand_as(got)]))
