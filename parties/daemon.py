@@ -13,7 +13,7 @@ keeps serving; a failed MPC session (timeout, lost peer) fails its batch only.
 Who may call what: the client of a request is its key's client chunk, which the access
 control (protocol.net.zenoh_acl) lets only that UAV's certificate put on, so it is
 authenticated; every client is a UAV identity (the PKI issues no other client
-certificates) and may run only the programs that declare UAV callers (gpt2.generate),
+certificates) and may run only the programs that declare UAV callers (command.generate, gpt2.generate),
 the engine's ops.* only with `serve_ops_to_uavs` (parties.programs.authorize).  Before a
 request is decoded its size is checked against the largest legitimate request of this
 daemon (`_request_limit`) and its client's requests in flight against
@@ -86,13 +86,17 @@ class DaemonConfig(BaseModel):
     batch_window_s: Annotated[float, Field(ge=0, le=10)] = Field(
         0.0, description="how long the leader holds a ready request for others to join its batch")
     model_shares: Path | None = Field(None, description="share directory from `privswarm model share` (serves "
-                                      "gpt2.generate)")
+                                      "command.generate for a lean command model, gpt2.generate for a GPT-2)")
     model_hash: Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")] | None = Field(
         None, description="refuse to start unless the shared model has this hash")
     serve_ops_to_uavs: bool = Field(
         False, description="serve the engine's ops.* programs to UAV identities: benchmarks and tests only (an op "
         "on a large input makes the parties send far more than the request); otherwise a UAV may call only "
-        "gpt2.generate")
+        "the model programs")
+    reveal_command_length: bool = Field(
+        False, description="let gpt2.generate requests stop at an end token (eos_id): every party then learns each "
+        "command's length in tokens, which names the command (docs/security.md). Benchmarks only; a lean command "
+        "model always runs its fixed pass")
     max_pending_per_client: Annotated[int, Field(ge=1, le=4096)] = Field(
         4, description="requests one client may have waiting at this party; more are refused at once")
     max_ops_input_elements: Annotated[int, Field(ge=1, le=messages.MAX_INPUT_ELEMENTS)] = Field(
@@ -188,7 +192,8 @@ class PartyDaemon:
 
         cfg = self.config
         if cfg.model_shares is not None:
-            self.model = generation.LoadedModel.load(cfg.model_shares, self.index, cfg.model_hash)
+            self.model = generation.LoadedModel.load(cfg.model_shares, self.index, cfg.model_hash,
+                                                     cfg.reveal_command_length)
             s = self.model.shape
             log.info(_kv(event="model_loaded", model=self.model.manifest.model_hash[:16], layers=s.n_layer,
                          width=s.n_embd, vocab=s.vocab_size))

@@ -28,10 +28,11 @@ TimeoutOpt = Annotated[float | None, typer.Option(
 BatchOpt = Annotated[int | None, typer.Option(
     "--max-batch", help="Most requests run together in one MPC session (default 8).")]
 ModelOpt = Annotated[Path | None, typer.Option(
-    "--model-shares", help="Share directory from `privswarm model share`; serves gpt2.generate requests.")]
+    "--model-shares", help="Share directory from `privswarm model share`; serves command.generate (a lean command "
+    "model) or gpt2.generate (a GPT-2) requests.")]
 OpsOpt = Annotated[bool, typer.Option(
     "--serve-ops-to-uavs", help="Serve the engine's ops.* programs to UAV identities (benchmarks and tests only; "
-    "by default a UAV may call only gpt2.generate).")]
+    "by default a UAV may call only the model programs).")]
 LogOpt = Annotated[str, typer.Option("--log-level", help="Logging level: DEBUG, INFO, WARNING or ERROR.")]
 
 

@@ -7,10 +7,11 @@ here; anything unexpected is a clear error before any communication.
 
 Every program declares who may call it (`Program.callers`): `UAV` for what a UAV
 identity (role uav-N, the only client identity the deployment's PKI issues) may run,
-i.e. `gpt2.generate`; `BENCHMARK` for the engine's `ops.*` programs, which a daemon
-serves to clients only with its `serve_ops_to_uavs` switch (benchmarks and tests):
-an op on a large input makes the parties send far more than the request (a 131 KB
-bit input to ops.exp made party 0 send 275 MB).  The daemon checks it (`authorize`).
+i.e. the model programs `command.generate` and `gpt2.generate`; `BENCHMARK` for the
+engine's `ops.*` programs, which a daemon serves to clients only with its
+`serve_ops_to_uavs` switch (benchmarks and tests): an op on a large input makes the
+parties send far more than the request (a 131 KB bit input to ops.exp made party 0
+send 275 MB).  The daemon checks it (`authorize`).
 """
 
 from __future__ import annotations

@@ -19,7 +19,8 @@ def model_and_daemons(tmp_path_factory):
     root = tmp_path_factory.mktemp("gpt2-daemons")
     model = tiny_shared_model(root)
     config = root / "daemon.json"
-    config.write_text('{"batch_window_s": 1.0}')  # wide enough that two concurrent UAV requests share a batch
+    config.write_text('{"batch_window_s": 1.0, "reveal_command_length": true}')  # a wide window: two concurrent
+    # UAV requests share a batch; the end-token stop (a length leak) is allowed here to test it
     with Daemons(root, uavs=2, serve_ops_to_uavs=True,  # warm_client's ops.mul
                  extra_args=("--model-shares", str(root / "shares"), "--config", str(config))) as d:
         d.start()
