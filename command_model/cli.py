@@ -105,9 +105,7 @@ def eval_command(
             results[f"model (mpc plaintext) / {split}"] = evaluate.evaluate_texts(plain, refs)
             results[f"model (mpc plaintext) / {split}"]["agreement_with_secure"] = agree
         if baselines and functions != "secure":
-            c = net.config
-            untuned = build_model(TrainConfig(n_layer=c.n_layer, n_embd=c.n_embd, n_head=c.n_head,
-                                              n_positions=c.n_positions), c.vocab_size, c.eos_token_id).eval()
+            untuned = _untuned(net, build_model, TrainConfig)
             results[f"untuned same shape / {split}"] = evaluate.evaluate_texts(
                 generate_commands(untuned, tokenizer, captions), refs)
             results[f"expert text (upper bound) / {split}"] = evaluate.evaluate_texts(list(refs), refs)
@@ -120,6 +118,20 @@ def eval_command(
         if "exact_match_by_rule" in r:
             typer.echo(f"\n{name}, by expert rule:\n{evaluate.rule_table(r['exact_match_by_rule'])}")
     typer.echo(f"report: {out}")
+
+
+def _untuned(net, build_model, train_config):
+    """A model of the same shape with its initial random weights (the floor any training must clear)."""
+    from command_model import lean
+
+    if isinstance(net, lean.LeanCommandModel):
+        import torch
+
+        torch.manual_seed(0)
+        return lean.LeanCommandModel(net.cfg).eval()
+    c = net.config
+    return build_model(train_config(n_layer=c.n_layer, n_embd=c.n_embd, n_head=c.n_head, n_positions=c.n_positions),
+                       c.vocab_size, c.eos_token_id).eval()
 
 
 def _expert_rules(rows: list[dict]) -> list[str] | None:

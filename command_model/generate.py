@@ -19,8 +19,20 @@ MAX_COMMAND_TOKENS = 48  # the longest canonical command is ~40 tokens with one 
 
 
 def load_model(directory: Path, functions: str = "mpc"):
-    """A saved command model and its tokenizer; functions 'mpc' (what the parties compute) or 'exact'."""
+    """A saved command model and its tokenizer; functions 'mpc' (what the parties compute) or 'exact'.
+
+    A lean command model (command_model.lean) computes only functions the parties compute exactly (ReLU, the
+    quantised 1/L), so both settings load the same model."""
     from transformers import GPT2LMHeadModel
+
+    from command_model import lean
+
+    if lean.is_lean_dir(Path(directory)):
+        if functions not in ("mpc", "exact"):
+            raise ValueError("functions must be 'mpc' or 'exact'")
+        model = lean.load(Path(directory))
+        lean.check_codec(model.cfg)
+        return model, load_tokenizer(directory)
 
     model = GPT2LMHeadModel.from_pretrained(str(directory), local_files_only=True, attn_implementation="eager")
     model.eval()
@@ -62,8 +74,35 @@ def greedy(model, prompts: list[list[int]], eos_id: int, max_new: int = MAX_COMM
     return out
 
 
+def lean_prompts(model, tokenizer, captions: list[str]) -> list[list[int]]:
+    """The lean model's prompts: caption + COMMAND_TOKEN, cut from the left to leave room for the slots (as the
+    UAV cuts them, uav_node.command_source)."""
+    from command_model import lean
+
+    return lean.prompt_ids(model.cfg, tokenizer, captions)
+
+
+@torch.inference_mode()
+def lean_tokens(model, prompts: list[list[int]], batch_size: int = 64) -> list[list[int]]:
+    """Every slot's token for each prompt (left-padded batches of similar length, as the parties batch)."""
+    from command_model.lean_train import left_pad
+
+    order = sorted(range(len(prompts)), key=lambda i: len(prompts[i]))
+    out: list[list[int]] = [[] for _ in prompts]
+    for start in range(0, len(order), batch_size):
+        rows = order[start:start + batch_size]
+        ids, lengths = left_pad([prompts[i] for i in rows], 0)
+        for k, t in zip(rows, model.predict(ids, lengths).tolist(), strict=True):
+            out[k] = t
+    return out
+
+
 def generate_commands(model, tokenizer, captions: list[str], batch_size: int = 64) -> list[str]:
-    """The model's command text for each caption."""
+    """The model's command text for each caption ("" where a lean model's tokens form no command)."""
+    from command_model import lean
+
+    if isinstance(model, lean.LeanCommandModel):
+        return lean.decode_texts(lean_tokens(model, lean_prompts(model, tokenizer, captions), batch_size))
     eos_id = tokenizer.convert_tokens_to_ids(EOS_TOKEN)
     prompts = tokenizer([c + COMMAND_TOKEN for c in captions], add_special_tokens=False)["input_ids"]
     limit = model.config.n_positions

@@ -52,7 +52,7 @@ from uav_node.language.commands import CommandParseError
 
 __all__ = [
     "END_ID", "MAX_COMMAND_TOKENS", "MAX_COMMAND_TOKENS_REQUIRED", "PAD_ID", "TOKENS_PER_KIND", "VOCAB_SIZE",
-    "CommandParseError", "decode", "decode_text", "encode", "vocabulary",
+    "CommandParseError", "decode", "decode_text", "encode", "number_tokens", "vocabulary",
 ]
 
 _SCALE = 10 ** c.DECIMALS  # numbers are integers of this many parts of a unit (tenths)
@@ -290,6 +290,17 @@ def _grid_tenths(value: float, what: str) -> int:
     if t / _SCALE != float(value):
         raise ValueError(f"{what} = {value!r} is not on the {c.DECIMALS}-decimal grid")
     return t
+
+
+def number_tokens(tenths: int) -> list[int] | None:
+    """The two tokens of a number given in integer tenths, as a command field writes it, or None when the encoding
+    has no tokens for it (|tenths| >= 10000, or below -5099). The command model's prompt writes a caption's numbers
+    this way too (command_model.prompt_numbers), so copying a number is copying its tokens."""
+    high, low = divmod(abs(tenths), _PAIR)
+    table = _NEG_HIGH if tenths < 0 else _PAIRS
+    if high >= len(table):
+        return None
+    return [table[high], _PAIRS[low]]
 
 
 def _show(tok: int) -> str:

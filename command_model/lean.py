@@ -1,0 +1,58 @@
+"""The MPC-lean command model tied to the command encoding: its configuration and training targets.
+
+The model itself (parties.lean_model) knows only vocabulary sizes; here its slots and outputs are the codec's
+(uav_node.language.codec): slot k writes the command's k-th token, then pad tokens after the end token.
+"""
+
+from __future__ import annotations
+
+from parties.lean_model import PROMPT_BPE, PROMPT_NUMBERS, LeanCommandModel, LeanConfig, is_lean_dir, load, save
+from uav_node.language import codec, commands
+
+__all__ = ["PROMPT_BPE", "PROMPT_NUMBERS", "LeanCommandModel", "LeanConfig", "config_for", "decode_texts",
+           "is_lean_dir", "load", "prompt_ids", "save", "targets"]
+
+
+def config_for(vocab_size: int, n_positions: int, **shape: int) -> LeanConfig:
+    """A lean model writing this codec's commands."""
+    return LeanConfig(vocab_size=vocab_size, n_positions=n_positions, n_slots=codec.MAX_COMMAND_TOKENS,
+                      n_out=codec.VOCAB_SIZE, **shape)
+
+
+def check_codec(cfg: LeanConfig) -> None:
+    if (cfg.n_slots, cfg.n_out) != (codec.MAX_COMMAND_TOKENS, codec.VOCAB_SIZE):
+        raise ValueError(f"the model writes {cfg.n_slots} tokens of {cfg.n_out}, the command encoding needs "
+                         f"{codec.MAX_COMMAND_TOKENS} of {codec.VOCAB_SIZE}")
+
+
+def targets(command_text: str) -> list[int]:
+    """The n_slots codec tokens a command is trained to: its encoding, then pad tokens."""
+    ids = codec.encode(commands.parse(command_text))
+    return ids + [codec.PAD_ID] * (codec.MAX_COMMAND_TOKENS - len(ids))
+
+
+def decode_texts(token_rows) -> list[str]:
+    """Each row's canonical sentence, or "" where the tokens do not form a command (never flown)."""
+    out = []
+    for row in token_rows:
+        try:
+            out.append(codec.decode_text([int(t) for t in row]))
+        except commands.CommandParseError:
+            out.append("")
+    return out
+
+
+def prompt_ids(cfg: LeanConfig, tokenizer, captions: list[str]) -> list[list[int]]:
+    """Each caption's prompt (caption + COMMAND_TOKEN) as the model reads it, cut from the left to leave room for
+    the slots; the UAV builds the same (uav_node.command_source)."""
+    from command_model.prompt_numbers import encode_prompts
+    from command_model.tokenizer import COMMAND_TOKEN
+
+    if cfg.prompt == PROMPT_NUMBERS:
+        prompts = encode_prompts(tokenizer, captions)
+    elif cfg.prompt == PROMPT_BPE:
+        prompts = tokenizer([c + COMMAND_TOKEN for c in captions], add_special_tokens=False)["input_ids"]
+    else:
+        raise ValueError(f"unknown prompt format {cfg.prompt!r}")
+    limit = cfg.n_positions - cfg.n_slots
+    return [p[-limit:] for p in prompts]

@@ -1,0 +1,73 @@
+"""The lean command model's prompt: the caption's text in the BPE tokenizer, its numbers as command-encoding tokens.
+
+Why: the lean model writes each number of a command as two tokens of the command encoding, a high and a low digit
+pair of its value in tenths (uav_node.language.codec). With the caption's numbers written the same way, copying a
+number from the caption is copying two tokens, which a one-pass model learns far more easily than assembling digit
+pairs from the BPE's single digits and a decimal point; and a number takes two prompt positions instead of up to
+five, which shortens the secure pass (its bytes grow with the prompt).
+
+A number here is a run of digits with an optional one-digit decimal part and an optional minus sign, not attached to
+a letter, '#' or another number ("NFZ-15", "M1", "uav-3", "#4" and "14.95" stay BPE text), whose value the encoding
+has tokens for (codec.number_tokens). Prompt ids: the BPE's ids below `base` (the tokenizer's vocabulary size), a
+number token `t` as `base + t`.
+"""
+
+from __future__ import annotations
+
+import re
+
+from command_model.tokenizer import COMMAND_TOKEN
+from uav_node.language import codec
+
+_NUMBER = re.compile(r"-?\d+(?:\.\d+)?")
+_ATTACHED = re.compile(r"[A-Za-z0-9#.]")
+
+
+def split_numbers(text: str) -> list[str | int]:
+    """The caption as text pieces and numbers (integer tenths), in order."""
+    out: list[str | int] = []
+    at = 0
+    for m in _NUMBER.finditer(text):
+        start, raw = m.start(), m.group(0)
+        if start > 0 and _ATTACHED.match(text[start - 1]):
+            continue  # "M1", "x1.5", and "NFZ-15" (a hyphen after a letter: a name, not a sign)
+        end = m.end()
+        if end < len(text) and text[end] in "0123456789":
+            continue
+        whole, _, frac = raw.lstrip("-").partition(".")
+        if len(frac) > 1:
+            continue
+        tenths = int(whole) * 10 + (int(frac) if frac else 0)
+        tenths = -tenths if raw.startswith("-") else tenths
+        if codec.number_tokens(tenths) is None:
+            continue
+        if start > at:
+            out.append(text[at:start])
+        out.append(tenths)
+        at = end
+    if at < len(text):
+        out.append(text[at:])
+    return out
+
+
+def encode_prompts(tokenizer, captions: list[str]) -> list[list[int]]:
+    """Each caption's prompt ids (caption, then COMMAND_TOKEN); the tokenizer runs once over all text pieces."""
+    base = len(tokenizer)
+    pieces = [split_numbers(c) + [COMMAND_TOKEN] for c in captions]
+    texts = [p for row in pieces for p in row if isinstance(p, str)]
+    ids = iter(tokenizer(texts, add_special_tokens=False)["input_ids"]) if texts else iter(())
+    out = []
+    for row in pieces:
+        prompt: list[int] = []
+        for p in row:
+            if isinstance(p, str):
+                prompt += next(ids)
+            else:
+                prompt += [base + t for t in codec.number_tokens(p)]
+        out.append(prompt)
+    return out
+
+
+def vocab_size(tokenizer) -> int:
+    """The prompt vocabulary: the BPE's and the command encoding's tokens."""
+    return len(tokenizer) + codec.VOCAB_SIZE

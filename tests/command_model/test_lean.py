@@ -1,0 +1,76 @@
+"""The lean command model's training side: its targets, its prompt with numbers as command-encoding tokens, the
+conversion from a GPT-2 and the vocabulary extension, and the UAV building the same prompt."""
+
+from __future__ import annotations
+
+import shutil
+
+import pytest
+import torch
+
+from command_model import DEFAULT_MODEL_DIR, lean
+from command_model.lean_train import extend_for_numbers
+from command_model.prompt_numbers import encode_prompts, split_numbers
+from command_model.tokenizer import COMMAND_TOKEN, load_tokenizer
+from uav_node.language import codec
+from uav_node.language import commands as c
+
+
+@pytest.fixture(scope="module")
+def tok():
+    return load_tokenizer(DEFAULT_MODEL_DIR)
+
+
+def test_split_numbers_keeps_names_and_unencodable_numbers_as_text():
+    got = split_numbers("NFZ-15 at (59,17,-30), z=-30; 14.95 m, 28.4%, M1 #4 09:25 -2°C 1200 m uav-3 -0.5")
+    assert got == ["NFZ-15 at (", 590, ",", 170, ",", -300, "), z=", -300, "; 14.95 m, ", 284, "%, M1 #4 ", 90,
+                   ":", 250, " ", -20, "°C 1200 m uav-3 ", -5]
+    assert split_numbers("no numbers") == ["no numbers"]
+    assert split_numbers("-6000 and 999.9 or 1000") == ["-6000 and ", 9999, " or 1000"]  # no tokens: text
+
+
+def test_a_caption_number_is_the_commands_number_tokens(tok):
+    (ids,) = encode_prompts(tok, ["Climb to 62.5 m"])
+    base = len(tok)
+    cmd = codec.encode(c.Climb(altitude_m=62.5))
+    assert [t - base for t in ids if t >= base] == cmd[1:3]  # the caption's 62.5 is the command's 62.5
+    text = [t for t in ids if t < base]
+    assert tok.decode(text) == "Climb to  m" + COMMAND_TOKEN
+
+
+def test_targets_pad_every_command_to_the_slots():
+    for cmd in (c.Land(), c.Orbit(x=-12.5, y=40, radius_m=20, altitude_m=50)):
+        t = lean.targets(c.render(cmd))
+        assert len(t) == codec.MAX_COMMAND_TOKENS and codec.decode(t) == cmd
+        assert t[len(codec.encode(cmd)):] == [codec.PAD_ID] * (len(t) - len(codec.encode(cmd)))
+
+
+def test_vocabulary_extension_keeps_the_bpe_and_starts_pairs_from_their_digits(tok):
+    cfg = lean.config_for(len(tok), 64, n_layer=1, n_embd=16, n_head=2, n_inner=32)
+    torch.manual_seed(0)
+    m = lean.LeanCommandModel(cfg)
+    ext = extend_for_numbers(m, tok)
+    assert ext.cfg.prompt == lean.PROMPT_NUMBERS and ext.cfg.vocab_size == len(tok) + codec.VOCAB_SIZE
+    assert torch.equal(ext.wte.weight[: len(tok)], m.wte.weight)
+    pair = codec.vocabulary().index("35")
+    digits = [tok.convert_tokens_to_ids(ch) for ch in "35"]
+    assert torch.allclose(ext.wte.weight[len(tok) + pair], m.wte.weight[digits].mean(0))
+    assert torch.equal(ext.head.weight, m.head.weight)
+
+
+def test_the_uav_builds_the_prompt_the_model_was_trained_on(tmp_path, tok):
+    from uav_node.command_source import PlaintextSource
+
+    cfg = lean.config_for(len(tok) + codec.VOCAB_SIZE, 64, n_layer=1, n_embd=16, n_head=2, n_inner=32,
+                          prompt=lean.PROMPT_NUMBERS)
+    lean.save(lean.LeanCommandModel(cfg), tmp_path)
+    for f in DEFAULT_MODEL_DIR.iterdir():
+        if f.name.startswith("tokenizer"):
+            shutil.copy(f, tmp_path / f.name)
+    caption = "Battery is at 54%. " * 12 + "Movement was detected at (59, 10.0)."
+    src = PlaintextSource(tmp_path)
+    ids, truncated = src._prompt(caption)
+    assert [ids] == lean.prompt_ids(cfg, tok, [caption]) and truncated
+    assert len(ids) == cfg.n_positions - cfg.n_slots
+    result = src.command(caption)
+    assert result.generated_tokens == cfg.n_slots  # every slot, whatever the command
