@@ -556,3 +556,22 @@ def test_killed_party_fails_the_request_within_the_timeout_and_restart_recovers(
     out = uav0.call("ops.argmax", {"x": x[:4, :64]}, timeout_s=60)
     assert torch.equal(out["y"].argmax(-1), decode(encode(x[:4, :64])).argmax(-1))
     assert_serves(uav0)
+
+
+def test_a_request_to_a_dead_party_fails_at_once_and_names_it(daemons, uav0):
+    """Issue 32: the client's presence view already shows the party gone, so the request is not sent and the UAV
+    is told within a couple of seconds instead of waiting out its timeout (600 s in the demo)."""
+    from uav_node.links.mpc_client import PRESENCE_SETTLE_S
+
+    assert daemons.kill_party(1) == -9
+    deadline = time.monotonic() + 30
+    while uav0.presence.is_alive("operator-station-1"):
+        assert time.monotonic() < deadline, "the killed party's liveliness token did not go"
+        time.sleep(0.05)
+    started = time.monotonic()
+    with pytest.raises(MpcRequestError, match="operator-station-1 are not present"):
+        uav0.call("ops.mul", {"x": torch.ones(2), "y": torch.ones(2)}, timeout_s=600)
+    assert time.monotonic() - started <= PRESENCE_SETTLE_S + 1.0
+    daemons.start((1,))
+    uav0.wait_for_parties(30)
+    assert_serves(uav0)

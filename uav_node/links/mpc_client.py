@@ -28,6 +28,15 @@ class MpcRequestError(ProtocolError):
     """The parties refused or failed a request (the reason names no secret)."""
 
 
+PRESENCE_SETTLE_S = 2.0
+"""How long a call waits for a party that is not present before it refuses to send: the liveliness view can lag a
+party's (re)start by a moment."""
+PARTY_LOSS_GRACE_S = 3.0
+"""How long a call in flight waits after a party's liveliness token goes before it fails on its own: the surviving
+parties' error, which names the cause, usually arrives first (they see the link close at once)."""
+POLL_S = 0.25
+
+
 @dataclass
 class CallStats:
     """What one call cost the client: bytes uploaded to and received from each party, and wall time.
@@ -89,6 +98,10 @@ class MpcClient:
                                                reliability=zenoh.Reliability.RELIABLE) for p in range(3)]
         try:
             deadline = time.monotonic() + timeout_s
+            missing = self.presence.wait_for(PARTY_ROLES, min(PRESENCE_SETTLE_S, timeout_s))
+            if missing:
+                raise MpcRequestError(f"parties {', '.join(sorted(missing))} are not present (no liveliness token): "
+                                      f"the request was not sent")
             for p, pub in enumerate(pubs):
                 while not pub.matching_status.matching:
                     if time.monotonic() > deadline:
@@ -102,13 +115,23 @@ class MpcClient:
                 self.last.upload_bytes.append(len(payload))
                 pub.put(payload)
             results: dict[int, list] = {}
+            gone_since: dict[str, float] = {}
             while len(results) < 3:
-                wait = deadline - time.monotonic()
+                now = time.monotonic()
+                wait = deadline - now
                 if wait <= 0:
                     raise MpcRequestError(f"no result from parties {sorted(set(range(3)) - set(results))} "
                                           f"within {timeout_s:.0f} s")
+                alive = self.presence.alive()
+                for role in PARTY_ROLES:
+                    if role in alive:
+                        gone_since.pop(role, None)
+                    elif now - gone_since.setdefault(role, now) >= PARTY_LOSS_GRACE_S:
+                        raise MpcRequestError(f"party {PARTY_ROLES.index(role)} ({role}) left the network "
+                                              f"{now - gone_since[role]:.1f} s ago (its liveliness token is gone): "
+                                              f"the request cannot complete")
                 try:
-                    kind, key, payload = replies.get(timeout=wait)
+                    kind, key, payload = replies.get(timeout=min(wait, POLL_S))
                 except queue.Empty:
                     continue
                 party = int(key.rsplit("/", 1)[1])
@@ -144,3 +167,15 @@ def generate(client: MpcClient, token_ids: list[int], vocab_size: int, max_new_t
     if eos_id is not None and eos_id in ids:
         ids = ids[: ids.index(eos_id) + 1]
     return ids
+
+
+def generate_command(client: MpcClient, token_ids: list[int], vocab_size: int, timeout_s: float = 600.0) -> list[int]:
+    """The command tokens of the deployment's lean command model (program command.generate): the prompt is shared
+    at the source as for `generate`; the parties run one pass of the model's fixed length and reveal nothing, and
+    only this client reconstructs all of the model's slots (it cuts them at the end token itself)."""
+    if not token_ids or any(not 0 <= t < vocab_size for t in token_ids):
+        raise ValueError("token ids must be non-empty and inside the vocabulary")
+    onehot = torch.nn.functional.one_hot(torch.tensor([token_ids]), vocab_size).to(torch.int64)
+    out = client.call("command.generate", {"prompt": onehot}, {}, frac=0, timeout_s=timeout_s, raw=True,
+                      boolean=("prompt",))
+    return [int(t) for t in out["tokens"][0]]
