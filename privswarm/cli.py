@@ -152,6 +152,11 @@ def bench_transport(
     run_transport_benchmark(json_path=json_path, quick=quick)
 
 
+def _given(value: int, default: int) -> int | None:
+    """The option's value if the user changed it from its default (typer cannot tell otherwise)."""
+    return None if value == default else value
+
+
 @bench_app.command("gpt2")
 def bench_gpt2(
     config: Annotated[str, typer.Option("--config", help="Model shape: tiny, small (4x256, vocabulary 2048) or "
@@ -173,8 +178,27 @@ def bench_gpt2(
     repeats: Annotated[int, typer.Option("--repeats", min=1, help="With --netem: requests per profile.")] = 1,
     batch: Annotated[int, typer.Option("--batch", min=1, help="Prompts run as one batched forward per step (as "
                                        "the daemons batch several UAVs' requests).")] = 1,
+    model: Annotated[Path | None, typer.Option("--model", help="A saved command model directory instead of "
+                                               "--config: a lean command model (the shipped one) runs its one "
+                                               "fixed pass, a GPT-2 directory its --new-tokens decode steps. "
+                                               "With a lean model --prompt defaults to 75 tokens, the captions' "
+                                               "median.", file_okay=False)] = None,
 ) -> None:
     """Secure GPT-2 prefill and per-token generation time, bytes and rounds by phase, beside transformers."""
+    if model is not None:
+        from parties.lean_model import is_lean_dir
+
+        if netem is not None:
+            raise typer.BadParameter("--model runs the parties as processes; --netem takes --config",
+                                     param_hint="--netem")
+        if is_lean_dir(model):
+            from parties.bench.command import DEFAULT_PROMPT_TOKENS, run_command_benchmark
+
+            given = _given(prompt, 32)
+            run_command_benchmark(model, given if given is not None else DEFAULT_PROMPT_TOKENS, batch, parties,
+                                  json_path or Path("bench-results/gpt2.json"))
+            return
+        config = str(model)
     if netem is not None:
         if batch != 1:
             raise typer.BadParameter("--netem times single requests from one UAV client", param_hint="--batch")

@@ -259,6 +259,8 @@ def _summarise(config, prompt_len, new_tokens, parties, public, results, plain) 
                      for k in ops if k.startswith("decode/")}
     total = sum(sum(v["bytes_per_party"]) for v in table.values())
     prefill_bytes = sum(sum(v["bytes_per_party"]) for k, v in table.items() if k.startswith("prefill"))
+    command_bytes = sum(sum(v["bytes_per_party"]) for k, v in table.items() if k.startswith(("prefill", "decode")))
+    batch = len(results[0]["tokens"])
     machine = machine_facts()
     machine["parties"] = "3 processes, zenoh mTLS on 127.0.0.1" if parties == "processes" else "3 threads in process"
     if parties == "processes":
@@ -266,6 +268,14 @@ def _summarise(config, prompt_len, new_tokens, parties, public, results, plain) 
     machine["load_average_at_end"] = list(os.getloadavg())
     return {
         "machine": machine,
+        # issue 29's keys, comparable with a lean model's (parties.bench.command): every one of the new_tokens
+        # decode steps runs (no end-token stop), so this is the constant-length cost of a command of that length.
+        "rounds_prefill": results[0]["step_rounds"][0][1],
+        "rounds_per_decode_step": statistics.median(full_steps) if full_steps else None,
+        "decode_steps": len(results[0]["step_rounds"]) - 1,
+        "rounds_per_command": sum(n for _, n in results[0]["step_rounds"]),
+        "bytes_per_command": command_bytes / batch,
+        "wall_s_per_command": prefill + sum(decode),
         "config": {"name": config, **bench_shape(config)},
         "prompt_tokens": prompt_len,
         "batch": len(results[0]["tokens"]),
