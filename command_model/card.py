@@ -101,6 +101,16 @@ def _shown(path: Path) -> str:
 def _run_summary(training: dict, train_command: str) -> str:
     """The shipped run in one sentence group: command, optimiser, data size, stopping, wall time."""
     cfg, m = training["config"], training["machine"]
+    if "best_val_exact" in training:  # command_model.lean_train
+        return (f"`{train_command}`: AdamW (lr {cfg['lr']}, weight decay {cfg['weight_decay']}), {cfg['warmup_steps']} "
+                f"warm-up steps then a cosine decay to {cfg['min_lr_ratio']} of it over a {cfg['max_minutes']} min "
+                f"budget, batch {cfg['batch_size']}, gradient clip {cfg['grad_clip']}, cross-entropy over the "
+                f"{'slots'}, the best validation exact match kept (every {cfg['eval_every']} steps on "
+                f"{cfg['val_limit']} rows); {training['train_examples']} training examples, {training['steps']} "
+                f"steps, full epochs: {training['epochs_completed']}, best validation exact match "
+                f"{100 * training['best_val_exact']:.1f} % (loss {training['best_val_loss']:.4f}); "
+                f"{training['wall_minutes']} min on {m['cores']} cores ({m['cpu']}), {cfg['threads']} torch threads, "
+                f"Python {m['python']}, torch {m['torch']}.")
     return (f"`{train_command}`: AdamW (lr {cfg['lr']}, weight decay {cfg['weight_decay']}, betas 0.9/0.98), "
             f"{cfg['warmup_ratio']:.0%} warm-up then linear decay, batch {cfg['batch_size']}, dropout "
             f"{cfg['dropout']}, gradient clip {cfg['grad_clip']}, early stopping on validation loss (patience "
@@ -127,24 +137,29 @@ def write_card(model_dir: Path, eval_jsons: list[Path], train_command: str, eval
     results = _results(eval_jsons)
     n_params = _param_count(model_dir)
     files = sorted(p.name for p in model_dir.iterdir() if p.is_file() and p.name != "README.md")
-    lines = [
-        "# PrivLLMSwarm default command model",
-        "",
-        "A GPT-2 (transformers `GPT2LMHeadModel`) trained from scratch on the synthetic caption -> command dataset "
-        "(`privswarm dataset generate`). It reads one UAV's caption and writes one command of the swarm "
-        "command language (`docs/commands.md`). The parties serve it under 3-party replicated secret sharing.",
-        "",
-        "## Model",
-        "",
-        f"- {config['n_layer']} layers, {config['n_embd']} wide, {config['n_head']} heads, {config['n_positions']} "
-        f"positions, vocabulary {config['vocab_size']} (byte-level BPE, one token per digit), tied LM head; "
-        f"{n_params / 1e6:.2f} M parameters; {_size_mb(model_dir):.1f} MB on disk with the tokenizer.",
-        f"- Trained MPC-aware: {cfg['mpc_aware']}. With MPC-aware training, the training forward used the engine's "
-        "GELU (`accurate`) and its softmax exp (`parties/mpc_aware.py`). Load it with "
-        "`command_model.generate.load_model(dir, 'mpc')` to get what the parties compute.",
-        "- Prompt format: `<caption><|command|>`; the model writes the command and `<|endoftext|>`.",
-        f"- Files: {', '.join(f'`{f}`' for f in files)}. `training.json` is the training run's record "
-        "(configuration, loss history, machine).",
+    lines = ["# PrivLLMSwarm default command model", ""]
+    if config.get("model_type") == "privswarm-lean":
+        lines += _lean_model_lines(config, n_params, _size_mb(model_dir), files)
+    else:
+        lines += [
+            "A GPT-2 (transformers `GPT2LMHeadModel`) trained from scratch on the synthetic caption -> command "
+            "dataset (`privswarm dataset generate`). It reads one UAV's caption and writes one command of the swarm "
+            "command language (`docs/commands.md`). The parties serve it under 3-party replicated secret sharing.",
+            "",
+            "## Model",
+            "",
+            f"- {config['n_layer']} layers, {config['n_embd']} wide, {config['n_head']} heads, "
+            f"{config['n_positions']} positions, vocabulary {config['vocab_size']} (byte-level BPE, one token per "
+            f"digit), tied LM head; {n_params / 1e6:.2f} M parameters; {_size_mb(model_dir):.1f} MB on disk with the "
+            "tokenizer.",
+            f"- Trained MPC-aware: {cfg['mpc_aware']}. With MPC-aware training, the training forward used the "
+            "engine's GELU (`accurate`) and its softmax exp (`parties/mpc_aware.py`). Load it with "
+            "`command_model.generate.load_model(dir, 'mpc')` to get what the parties compute.",
+            "- Prompt format: `<caption><|command|>`; the model writes the command and `<|endoftext|>`.",
+            f"- Files: {', '.join(f'`{f}`' for f in files)}. `training.json` is the training run's record "
+            "(configuration, loss history, machine).",
+        ]
+    lines += [
         "",
         "## Intended use",
         "",
@@ -199,7 +214,8 @@ def write_card(model_dir: Path, eval_jsons: list[Path], train_command: str, eval
         "",
         "## Training",
         "",
-        f"Supervised fine-tuning (`privswarm train sft`) on synthetic captions only. The last run: "
+        f"Supervised fine-tuning (`privswarm train {'lean' if 'best_val_exact' in training else 'sft'}`) on "
+        f"synthetic captions only. The last run: "
         f"{_run_summary(training, train_command)}{_averaged_sentence(model_dir)}{earlier}{pointer}",
         "",
         "## Limitations",
@@ -224,6 +240,34 @@ def write_card(model_dir: Path, eval_jsons: list[Path], train_command: str, eval
     if history_dir is not None:
         write_history(Path(history_dir), model_dir, train_command, previous_jsons or [])
     return card
+
+
+def _lean_model_lines(config: dict, n_params: int, size_mb: float, files: list[str]) -> list[str]:
+    return [
+        "An MPC-lean command model (`parties/lean_model.py`): a GPT-2-family decoder converted from the GPT-2 command "
+        "model it replaced and fine-tuned on the synthetic caption -> command dataset (`privswarm dataset "
+        "generate`). It reads one UAV's caption and writes one command of the swarm command language "
+        "(`docs/commands.md`) in the command encoding (`uav_node/language/codec.py`), all of it in one pass. The "
+        "parties serve it under 3-party replicated secret sharing (`command.generate`, `parties/lean.py`).",
+        "",
+        "## Model",
+        "",
+        f"- {config['n_layer']} blocks, {config['n_embd']} wide, {config['n_head']} heads, MLP {config['n_inner']}, "
+        f"{config['n_positions']} positions; no LayerNorm (a scale folded into the next linear map), attention "
+        "weights ReLU(q k^T / sqrt(d)) divided by the public number of visible keys, ReLU MLP; "
+        f"{n_params / 1e6:.2f} M parameters; {size_mb:.1f} MB on disk with the tokenizer.",
+        f"- Output: {config['n_slots']} slots after the prompt, each the argmax over the command encoding's "
+        f"{config['n_out']} tokens; the UAV cuts them at the end token and renders the sentence "
+        "(`uav_node.language.codec.decode_text`). Every request runs the same pass: the parties learn nothing "
+        "about the command, its kind or its length.",
+        f"- Prompt ({config['prompt']}): `<caption><|command|>` in the byte-level BPE (vocabulary 2048), with "
+        "the caption's numbers written as the command encoding's two value tokens (`command_model/prompt_numbers.py`)"
+        f"; prompt vocabulary {config['vocab_size']}.",
+        "- Its float forward is what the parties compute, up to fixed-point rounding (ReLU and the quantised 1/L are "
+        "computed exactly): `command_model.generate.load_model(dir)` loads it.",
+        f"- Files: {', '.join(f'`{f}`' for f in files)}. `training.json` is the training run's record "
+        "(configuration, validation history, machine).",
+    ]
 
 
 def write_history(history_dir: Path, model_dir: Path, train_command: str, previous_jsons: list[Path]) -> Path:

@@ -57,6 +57,36 @@ def sft(
                f"{report['best_val_loss']:.4f}, {report['wall_minutes']} min; model in {out}")
 
 
+@train_app.command("lean")
+def lean_command(
+    dataset: list[Path] = typer.Option(..., "--dataset", help="training JSONL file(s); repeat the option"),
+    val: Path = typer.Option(Path("data/dataset/val.jsonl"), help="validation JSONL (its first --val-limit rows)"),
+    exclude: list[Path] = typer.Option([], "--exclude", help="JSONL files whose captions never enter training "
+                                       "(the reported splits)"),
+    out: Path = typer.Option(Path("runs/lean"), help="output model directory (the best validation model)"),
+    init_from: Path = typer.Option(DEFAULT_MODEL_DIR, help="a GPT-2 command model (converted) or a lean one"),
+    tokenizer: Path = typer.Option(None, help="the BPE tokenizer's directory (default: --init-from's)"),
+    max_minutes: float = typer.Option(50.0, help="wall-clock budget; the learning rate decays over it"),
+    batch_size: int = typer.Option(32),
+    lr: float = typer.Option(5e-4),
+    warmup_steps: int = typer.Option(150),
+    eval_every: int = typer.Option(400),
+    val_limit: int = typer.Option(600),
+    threads: int = typer.Option(2),
+    seed: int = typer.Option(0),
+) -> None:
+    """Train the MPC-lean command model (command_model.lean_train): one pass writes the command's codec tokens."""
+    from command_model.lean_train import LeanTrainConfig, train
+
+    cfg = LeanTrainConfig(datasets=[str(d) for d in dataset], val=str(val), out=str(out), init_from=str(init_from),
+                          tokenizer=str(tokenizer) if tokenizer else None, max_minutes=max_minutes,
+                          batch_size=batch_size, lr=lr, warmup_steps=warmup_steps, eval_every=eval_every,
+                          val_limit=val_limit, threads=threads, seed=seed, exclude=[str(e) for e in exclude])
+    report = train(cfg)
+    typer.echo(f"{report['steps']} steps, best validation exact match {100 * report['best_val_exact']:.1f} %, "
+               f"{report['wall_minutes']} min; model in {out}")
+
+
 def eval_command(
     model: Path = typer.Option(DEFAULT_MODEL_DIR, help="model directory (default: the shipped model)"),
     dataset: Path = typer.Option(Path("data/dataset")),

@@ -52,6 +52,9 @@ class LeanTrainConfig:
     exclude: list[str] = field(default_factory=list)
     """Splits whose captions are removed from the training pool (the reported test and held-out files)."""
     prompt: str = lean.PROMPT_NUMBERS
+    attention: str = "relu"
+    mlp: str = "relu"
+    """A GPT-2 conversion's attention and MLP functions (parties.lean_model.LeanConfig); a lean init keeps its own."""
     tokenizer: str | None = None
     """The BPE tokenizer's directory (default: init_from's)."""
 
@@ -89,7 +92,8 @@ def extend_for_numbers(model: lean.LeanCommandModel, tok) -> lean.LeanCommandMod
     return out
 
 
-def from_gpt2(gpt2_dir: Path, calib_prompts: list[list[int]] | None, pad_id: int) -> lean.LeanCommandModel:
+def from_gpt2(gpt2_dir: Path, calib_prompts: list[list[int]] | None, pad_id: int, attention: str = "relu",
+              mlp: str = "relu") -> lean.LeanCommandModel:
     """A lean model initialised from a Hugging Face GPT-2 command model (see the module docstring)."""
     from transformers import GPT2LMHeadModel
 
@@ -99,7 +103,7 @@ def from_gpt2(gpt2_dir: Path, calib_prompts: list[list[int]] | None, pad_id: int
     tok = load_tokenizer(gpt2_dir)
     c = hf.config
     cfg = lean.config_for(c.vocab_size, c.n_positions, n_layer=c.n_layer, n_embd=c.n_embd,
-                          n_head=c.n_head, n_inner=c.n_inner or 4 * c.n_embd)
+                          n_head=c.n_head, n_inner=c.n_inner or 4 * c.n_embd, attention=attention, mlp=mlp)
     model = lean.LeanCommandModel(cfg)
     t = hf.transformer
     with torch.no_grad():
@@ -192,7 +196,8 @@ def train(cfg: LeanTrainConfig) -> dict:
     tok = load_tokenizer(Path(cfg.tokenizer or cfg.init_from))
     pad_id = tok.pad_token_id
     warm = lean.is_lean_dir(Path(cfg.init_from))
-    model = lean.load(Path(cfg.init_from)).train() if warm else from_gpt2(Path(cfg.init_from), None, pad_id)
+    model = lean.load(Path(cfg.init_from)).train() if warm else \
+        from_gpt2(Path(cfg.init_from), None, pad_id, attention=cfg.attention, mlp=cfg.mlp)
     if cfg.prompt == lean.PROMPT_NUMBERS:
         model = extend_for_numbers(model, tok)
     excluded = {r["caption"] for split in cfg.exclude for r in read_jsonl(Path(split))}

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import torch
 
 from parties.lean_model import ATTN_SCALE_BITS, LeanConfig, layout
-from protocol.mpc import arith, compare
+from protocol.mpc import approx, arith, compare, nonlinear
 from protocol.mpc.arith import RightLimbCache
 from protocol.mpc.errors import ProtocolError
 from protocol.mpc.party import Party
@@ -114,14 +114,20 @@ class SecureLean:
             q = q.reshape(bsz, n_q, c.n_head, c.head_dim).permute(0, 2, 1, 3)
             k = k.reshape(bsz, s, c.n_head, c.head_dim).permute(0, 2, 1, 3)
             v = v.reshape(bsz, s, c.n_head, c.head_dim).permute(0, 2, 1, 3)
-            weights = relu_attention_weights(q, k, mult[:, None, :], mask[:, None])
-            ctx = arith.matmul(weights, v).permute(0, 2, 1, 3).reshape(bsz, n_q, d)
+            if c.attention == "softmax":
+                scores = arith.matmul(q, k.transpose(-1, -2))  # 1/sqrt(d_h) is in the query columns
+                ctx = nonlinear.attention(scores, v, mask=mask[:, None])  # softmax(scores) v
+            else:
+                weights = relu_attention_weights(q, k, mult[:, None, :], mask[:, None])
+                ctx = arith.matmul(weights, v)
+            ctx = ctx.permute(0, 2, 1, 3).reshape(bsz, n_q, d)
             return x + arith.linear(ctx, self.w(p + "proj.weight"), self.w(p + "proj.bias"))
 
     def _mlp(self, i: int, x: AShare) -> AShare:
         p = f"h.{i}."
         with self.party.label("mlp"):
-            hidden = compare.relu(arith.linear(x, self.w(p + "fc.weight"), self.w(p + "fc.bias")))
+            fc = arith.linear(x, self.w(p + "fc.weight"), self.w(p + "fc.bias"))
+            hidden = nonlinear.gelu(fc, approx.DEFAULT_GELU) if self.cfg.mlp == "gelu" else compare.relu(fc)
             return x + arith.linear(hidden, self.w(p + "out.weight"), self.w(p + "out.bias"))
 
     def logits(self, onehot: AShare, lengths: list[int]) -> AShare:

@@ -51,6 +51,11 @@ class LeanConfig:
     n_inner: int = 1024
     n_slots: int = 10  # the command encoding's longest command (uav_node.language.codec.MAX_COMMAND_TOKENS)
     n_out: int = 173  # its vocabulary (codec.VOCAB_SIZE); command_model.lean checks both against the codec
+    attention: str = "relu"
+    """"relu": ReLU(q k^T / sqrt(d)) / L (12 rounds); "softmax": the engine's softmax (parties.mpc_aware: max, its
+    exp, a reciprocal; about 57 rounds), for a model that keeps the GPT-2's attention."""
+    mlp: str = "relu"
+    """"relu" (10 rounds) or "gelu": the engine's `accurate` GELU (10 rounds, more bytes)."""
     prompt: str = PROMPT_BPE
     """How a caption becomes prompt ids (command_model.lean.prompt_ids): PROMPT_BPE, the BPE tokenizer alone, or
     PROMPT_NUMBERS, its numbers as command-encoding tokens (command_model.prompt_numbers). The parties do not read
@@ -126,14 +131,24 @@ class LeanBlock(nn.Module):
             x, q, mask, inv_len = x[:, -queries:], q[:, -queries:], mask[:, -queries:], inv_len[:, -queries:]
         q = q.reshape(b, -1, h, hd).transpose(1, 2)
         k, v = (z.view(b, s, h, hd).transpose(1, 2) for z in (k, v))
-        scores = (q @ k.transpose(-1, -2)) * (hd**-0.5) * inv_len[:, None, :, None].to(x.dtype)
-        weights = torch.relu(scores) * mask[:, None].to(x.dtype)
+        if self.cfg.attention == "softmax":
+            from parties.mpc_aware import softmax_secure
+
+            weights = softmax_secure((q @ k.transpose(-1, -2)) * (hd**-0.5), mask[:, None])
+        else:
+            scores = (q @ k.transpose(-1, -2)) * (hd**-0.5) * inv_len[:, None, :, None].to(x.dtype)
+            weights = torch.relu(scores) * mask[:, None].to(x.dtype)
         ctx = (weights @ v).transpose(1, 2).reshape(b, -1, d)
         return x + self.c_proj(ctx)
 
     def mlp(self, x: torch.Tensor) -> torch.Tensor:
         """x + MLP(scale_2 x)."""
-        return x + self.c_out(torch.relu(self.c_fc(self.scale_2 * x)))
+        hidden = self.c_fc(self.scale_2 * x)
+        if self.cfg.mlp == "gelu":
+            from parties.mpc_aware import gelu_accurate
+
+            return x + self.c_out(gelu_accurate(hidden))
+        return x + self.c_out(torch.relu(hidden))
 
 
 class LeanCommandModel(nn.Module):

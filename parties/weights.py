@@ -61,6 +61,8 @@ PARTY_FILE_MODE = 0o600
 NUM_PARTIES = 3
 TIED_HEAD = "lm_head.weight"
 LEAN_FAMILY = "lean"
+LEAN_ATTENTION = ("relu", "softmax")
+LEAN_MLP = ("relu", "gelu")
 LEAN_NO_EPSILON = 1.0
 """The lean model has no LayerNorm; its config's (unused) epsilon field holds this placeholder."""
 
@@ -100,6 +102,10 @@ class ModelConfig(BaseModel):
     """Lean only: the output slots after the prompt (the command encoding's longest command)."""
     n_out: int | None = None
     """Lean only: the head's outputs (the command encoding's vocabulary)."""
+    attention: str | None = None
+    """Lean only: its attention function (parties.lean_model.LeanConfig.attention)."""
+    mlp: str | None = None
+    """Lean only: its MLP's activation (parties.lean_model.LeanConfig.mlp)."""
 
     @property
     def is_lean(self) -> bool:
@@ -119,7 +125,7 @@ class ModelConfig(BaseModel):
             raise WeightError("this is a GPT-2, not a lean command model")
         return LeanConfig(vocab_size=self.vocab_size, n_positions=self.n_positions, n_layer=self.n_layer,
                           n_embd=self.n_embd, n_head=self.n_head, n_inner=self.n_inner, n_slots=self.n_slots,
-                          n_out=self.n_out)
+                          n_out=self.n_out, attention=self.attention or "relu", mlp=self.mlp or "relu")
 
     def canonical(self) -> dict:
         return self.model_dump(exclude_none=True)
@@ -131,7 +137,8 @@ class ModelConfig(BaseModel):
     def from_lean(cls, cfg: LeanConfig) -> ModelConfig:
         return cls(n_layer=cfg.n_layer, n_embd=cfg.n_embd, n_head=cfg.n_head, vocab_size=cfg.vocab_size,
                    n_positions=cfg.n_positions, n_inner=cfg.n_inner, layer_norm_epsilon=LEAN_NO_EPSILON,
-                   activation_function="relu", tied=False, family=LEAN_FAMILY, n_slots=cfg.n_slots, n_out=cfg.n_out)
+                   activation_function=cfg.mlp, tied=False, family=LEAN_FAMILY, n_slots=cfg.n_slots, n_out=cfg.n_out,
+                   attention=cfg.attention, mlp=cfg.mlp)
 
 
 class FixedPoint(BaseModel):
@@ -246,9 +253,12 @@ def _check_config_values(config: ModelConfig, where: str) -> None:
             raise WeightError(f"{where}: a lean model needs n_slots >= 1 and n_out >= 2")
         if config.n_slots >= config.n_positions:
             raise WeightError(f"{where}: {config.n_slots} slots leave no position for a prompt")
+        if config.attention not in LEAN_ATTENTION or config.mlp not in LEAN_MLP:
+            raise WeightError(f"{where}: a lean model's attention is one of {LEAN_ATTENTION} and its MLP one of "
+                              f"{LEAN_MLP}, got {config.attention!r} and {config.mlp!r}")
         return
-    if config.n_slots is not None or config.n_out is not None:
-        raise WeightError(f"{where}: n_slots and n_out belong to a lean model")
+    if any(v is not None for v in (config.n_slots, config.n_out, config.attention, config.mlp)):
+        raise WeightError(f"{where}: n_slots, n_out, attention and mlp belong to a lean model")
     if not config.layer_norm_epsilon > 0:
         raise WeightError(f"{where}: layer_norm_epsilon must be positive, got {config.layer_norm_epsilon}")
 

@@ -193,3 +193,20 @@ def test_relu_attention_weights_are_within_an_ulp_of_float64():
         float(mult.max()) / 2.0**ATTN_SCALE_BITS
     assert float((got - want).abs().max()) <= bound
     assert torch.equal(got[~mask.expand_as(got)], torch.zeros_like(got[~mask.expand_as(got)]))
+
+
+@pytest.mark.parametrize("attention,mlp", [("softmax", "gelu"), ("relu", "gelu"), ("softmax", "relu")])
+def test_the_other_functions_match_their_float_mirrors(attention, mlp):
+    """A lean model that keeps the GPT-2's softmax attention or GELU (the engine's approximations in both)."""
+    m = tiny(8, attention=attention, mlp=mlp)
+    ids, lengths = padded_prompts([6, 3], m.cfg.vocab_size, 8)
+    with torch.no_grad():
+        want = plain_logits(m, ids, lengths)
+
+    def body(sm, x, p):
+        return decode(io.reveal(sm.logits(x, lengths)), sm.frac)
+
+    got = secure_run(m, ids, lengths, body)[0]
+    err, top = float((got - want).abs().max()), float(want.abs().max())
+    print(f"{attention}/{mlp}: max abs logit error {err:.2e} (|logit| up to {top:.2f})")
+    assert err <= 1e-2 * top  # the engine's exp, reciprocal and GELU approximations, not only rounding

@@ -352,3 +352,12 @@ def test_the_codec_imports_only_the_standard_library_and_the_command_language():
     imported |= {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
     outside = {m for m in imported if m.split(".")[0] not in sys.stdlib_module_names and m != "__future__"}
     assert outside <= {"uav_node.language", "uav_node.language.commands"}, outside
+
+
+def test_number_tokens_are_the_fields_tokens_and_none_outside_the_table():
+    """command_model.prompt_numbers writes a caption's numbers with these, so they must be a field's own tokens."""
+    cmd = c.Orbit(x=-25.0, y=359.9, radius_m=20.0, altitude_m=40.0)
+    fields = k.encode(cmd)[1:-1]
+    assert [t for v in (-250, 3599, 200, 400) for t in k.number_tokens(v)] == fields
+    assert k.number_tokens(9999) is not None and k.number_tokens(10000) is None
+    assert k.number_tokens(-5099) is not None and k.number_tokens(-5100) is None
