@@ -100,7 +100,9 @@ def layout(lengths: list[int], total: int, n_slots: int) -> tuple[torch.Tensor, 
     real = t[None, :] >= pad
     causal = torch.tril(torch.ones(width, width, dtype=torch.bool))
     mask = causal[None] & real[:, None, :] & real[:, :, None]
-    visible = mask.sum(-1).clamp(min=1)  # a padded query sees nothing; its output is never used
+    # A padded query attends to itself only, so a softmax over its row is defined (its output is never used).
+    mask = mask | (torch.eye(width, dtype=torch.bool)[None] & ~real[:, :, None])
+    visible = mask.sum(-1)
     return positions, mask, length_scale(visible)
 
 

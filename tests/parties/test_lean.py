@@ -75,7 +75,7 @@ def test_length_scale_is_the_quantised_reciprocal():
 def test_layout_counts_only_real_keys():
     positions, mask, inv_len = layout([3, 1], 3, 2)
     assert positions[1].tolist() == [0, 0, 0, 1, 2]
-    assert mask[1].sum(-1).tolist() == [0, 0, 1, 2, 3]
+    assert mask[1].sum(-1).tolist() == [1, 1, 1, 2, 3]  # padded queries see themselves only
     assert mask[0].sum(-1).tolist() == [1, 2, 3, 4, 5]
     assert float(inv_len[0, 4]) == pytest.approx(0.2, abs=2**-13)
 

@@ -1,0 +1,114 @@
+"""What a party sees does not depend on the command: the shipped lean command model, a Land caption against a move
+caption of the same token length, gives every party the same transcript.
+
+The transcript is every frame each party receives on each of its links, in order: op label, dtype, shape and byte
+count (the
+header fields of protocol.mpc.framing, payloads aside, which are uniformly random shares), and the rounds of each
+party's meter. A decode that stopped at the end token would differ here at once (Land is 2 of the encoding's tokens,
+a move 10), as would a data-dependent reveal. The payloads' independence from the secret is the statistical view test
+(tests/protocol/test_privacy.py) on the primitives the model is built from.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from command_model import DEFAULT_MODEL_DIR, lean
+from command_model.generate import lean_prompts, load_model
+from parties.lean import SecureLean
+from parties.weights import public_weights
+from protocol.mpc import framing, io
+from protocol.mpc.runner import run_local
+from protocol.mpc.transport import InMemoryHub
+from scenarios.dataset.generator import generate
+from uav_node.language.codec import END_ID, decode_text
+
+pytestmark = pytest.mark.timeout(600)
+
+
+def _pair():
+    """A Land caption and a MoveTo caption (by the expert) whose prompts have the same length, and the model's
+    commands for them."""
+    model, tok = load_model(DEFAULT_MODEL_DIR)
+    rows = generate(600, seed=11)
+    by_kind: dict[str, dict[int, tuple[str, list[int]]]] = {"Land": {}, "Move to": {}}
+    for r in rows:
+        kind = "Land" if r["command"].startswith("Land") else "Move to" if r["command"].startswith("Move to") else None
+        if kind is None:
+            continue
+        (ids,) = lean_prompts(model, tok, [r["caption"]])
+        by_kind[kind].setdefault(len(ids), (r["caption"], ids))
+    common = sorted(set(by_kind["Land"]) & set(by_kind["Move to"]))
+    assert common, "no Land and Move to captions of the same token length in the sample"
+    n = common[0]
+    return model, by_kind["Land"][n][1], by_kind["Move to"][n][1]
+
+
+def _transcript(model, weights, ids: list[int]):
+    hub = InMemoryHub()
+    frames: list[tuple[int, int, tuple]] = []
+
+    def tap(frm, to, frame):
+        h = framing.HEADER.unpack_from(frame, 0)
+        label = h[9].rstrip(b"\0").decode()
+        frames.append((frm, to, (label, h[2], tuple(h[10:10 + h[3]]), len(frame))))
+
+    hub.taps.append(tap)
+
+    def prog(p):
+        torch.set_num_threads(1)
+        shared = {k: io.share_from_party(p, 0, v, v.shape) for k, v in weights.items()}
+        onehot = torch.nn.functional.one_hot(torch.tensor([ids]), model.cfg.vocab_size).to(torch.int64)
+        prompt = io.share_from_party(p, 1, onehot, onehot.shape, frac=0)
+        before = p.meter.total.rounds
+        tokens = SecureLean(p, model.cfg, shared).generate(prompt, [len(ids)])
+        rounds = p.meter.total.rounds - before
+        return rounds, io.reveal(tokens)[0].tolist()  # revealed after the transcript's last command frame
+
+    results = run_local(prog, hub=hub, timeout_s=600)
+    # per link (sender -> receiver) in order: how the two links of a party interleave is thread timing
+    views = {party: {frm: [f for s, to, f in frames if to == party and s == frm] for frm in range(3)}
+             for party in range(3)}
+    return views, [r[0] for r in results], results[0][1]
+
+
+def test_two_prompts_of_one_length_give_every_party_the_same_transcript():
+    """Any lean model: the transcript depends on the prompt's length only, whatever the tokens say."""
+    from parties import lean_model
+
+    cfg = lean_model.LeanConfig(vocab_size=50, n_positions=40, n_layer=2, n_embd=32, n_head=2, n_inner=64,
+                                n_slots=6, n_out=20)
+    torch.manual_seed(1)
+    model = lean_model.LeanCommandModel(cfg)
+    with torch.no_grad():  # wide weights, the prompt's embeddings dominant: the output follows the prompt
+        for p in model.parameters():
+            p.normal_(0.0, 1.0)
+        model.head.bias.zero_()
+        model.slots.mul_(0.1)
+        model.wte.weight.mul_(3.0)
+    weights = {k: v.double() for k, v in model.export_state().items()}
+    g = torch.Generator().manual_seed(2)
+    a = torch.randint(0, 50, (11,), generator=g).tolist()
+    want = model.predict(torch.tensor([a]), [11])
+    b = next(c for c in (torch.randint(0, 50, (11,), generator=g).tolist() for _ in range(200))
+             if not torch.equal(model.predict(torch.tensor([c]), [11]), want))  # another output, the same length
+    view_a, rounds_a, tokens_a = _transcript(model, weights, a)
+    view_b, rounds_b, tokens_b = _transcript(model, weights, b)
+    assert tokens_a != tokens_b and rounds_a == rounds_b
+    for party in range(3):
+        assert view_a[party] == view_b[party], f"party {party} sees a different transcript"
+
+
+@pytest.mark.skipif(not lean.is_lean_dir(DEFAULT_MODEL_DIR), reason="the shipped model is a GPT-2, not lean")
+def test_land_and_move_give_every_party_the_same_transcript():
+    model, land, move = _pair()
+    weights = public_weights(DEFAULT_MODEL_DIR)
+    view_land, rounds_land, tokens_land = _transcript(model, weights, land)
+    view_move, rounds_move, tokens_move = _transcript(model, weights, move)
+    # the two commands differ in kind and in length (tokens before the end token)
+    assert decode_text(tokens_land).startswith("Land") and decode_text(tokens_move).startswith("Move to")
+    assert tokens_land.index(END_ID) != tokens_move.index(END_ID)
+    assert rounds_land == rounds_move
+    for party in range(3):
+        assert view_land[party] == view_move[party], f"party {party} sees a different transcript"
