@@ -12,7 +12,8 @@ The checks read what the processes wrote (scenarios.testbed.netns_mission): each
 trace.  Each UAV's first flown command must equal what the MPC-aware plaintext model answers to the same
 caption (uav_node.command_source.PlaintextSource, what the parties compute), its request must have been served
 by all three parties, and the simulated vehicle must then have moved toward the plan.  One secure batch of the
-shipped model takes ~15-25 s on loopback here (~10k rounds); the whole module ~2-3 minutes.
+shipped model takes about a minute on loopback here (every request runs all 48 decode steps, ~30k rounds);
+the whole module a few minutes.
 """
 
 from __future__ import annotations
@@ -25,7 +26,8 @@ from tests.harness.netns import require_netns, running_topology
 UAVS = 2
 MISSION_TIMEOUT_S = 420.0
 """From the nodes' start to both UAVs' first flown secure command: node start-up, one or two secure batches
-(~15-25 s each on an idle machine, a few times that while other work shares the 2 cores) and the climb."""
+(about a minute each on an idle machine: 48 fixed decode steps, more while other work shares the 2 cores) and
+the climb."""
 
 
 @pytest.fixture(scope="module")
