@@ -85,7 +85,7 @@ def lean_prompts(model, tokenizer, captions: list[str]) -> list[list[int]]:
 @torch.inference_mode()
 def lean_tokens(model, prompts: list[list[int]], batch_size: int = 64) -> list[list[int]]:
     """Every slot's token for each prompt (left-padded batches of similar length, as the parties batch)."""
-    from command_model.lean_train import left_pad
+    from command_model.lean import left_pad
 
     order = sorted(range(len(prompts)), key=lambda i: len(prompts[i]))
     out: list[list[int]] = [[] for _ in prompts]

@@ -6,11 +6,13 @@ The model itself (parties.lean_model) knows only vocabulary sizes; here its slot
 
 from __future__ import annotations
 
+import torch
+
 from parties.lean_model import PROMPT_BPE, PROMPT_NUMBERS, LeanCommandModel, LeanConfig, is_lean_dir, load, save
 from uav_node.language import codec, commands
 
 __all__ = ["PROMPT_BPE", "PROMPT_NUMBERS", "LeanCommandModel", "LeanConfig", "config_for", "decode_texts",
-           "is_lean_dir", "load", "prompt_ids", "save", "targets"]
+           "is_lean_dir", "left_pad", "load", "prompt_ids", "save", "targets"]
 
 
 def config_for(vocab_size: int, n_positions: int, **shape: int) -> LeanConfig:
@@ -29,6 +31,16 @@ def targets(command_text: str) -> list[int]:
     """The n_slots codec tokens a command is trained to: its encoding, then pad tokens."""
     ids = codec.encode(commands.parse(command_text))
     return ids + [codec.PAD_ID] * (codec.MAX_COMMAND_TOKENS - len(ids))
+
+
+def left_pad(seqs: list[list[int]], pad_id: int) -> tuple[torch.Tensor, list[int]]:
+    """Prompts as one (B, T) batch, right-aligned after pad_id (masked out: parties.lean_model.layout), and their
+    lengths."""
+    width = max(len(s) for s in seqs)
+    ids = torch.full((len(seqs), width), pad_id, dtype=torch.long)
+    for i, s in enumerate(seqs):
+        ids[i, width - len(s):] = torch.tensor(s, dtype=torch.long)
+    return ids, [len(s) for s in seqs]
 
 
 def decode_texts(token_rows) -> list[str]:

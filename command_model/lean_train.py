@@ -22,6 +22,7 @@ from torch import nn
 
 from command_model import lean
 from command_model.data import read_jsonl
+from command_model.lean import left_pad
 from command_model.tokenizer import COMMAND_TOKEN
 from parties import lean_model
 from uav_node.language import codec
@@ -57,14 +58,6 @@ class LeanTrainConfig:
     """A GPT-2 conversion's attention and MLP functions (parties.lean_model.LeanConfig); a lean init keeps its own."""
     tokenizer: str | None = None
     """The BPE tokenizer's directory (default: init_from's)."""
-
-
-def left_pad(seqs: list[list[int]], pad_id: int) -> tuple[torch.Tensor, list[int]]:
-    width = max(len(s) for s in seqs)
-    ids = torch.full((len(seqs), width), pad_id, dtype=torch.long)
-    for i, s in enumerate(seqs):
-        ids[i, width - len(s):] = torch.tensor(s, dtype=torch.long)
-    return ids, [len(s) for s in seqs]
 
 
 def extend_for_numbers(model: lean.LeanCommandModel, tok) -> lean.LeanCommandModel:

@@ -50,7 +50,7 @@ def _secure_lean(model_dir: Path, captions: list[str], batch_size: int) -> list[
     """The lean model's commands: one fixed pass per batch, nothing revealed until the end (here, for evaluation)."""
     from command_model import lean
     from command_model.generate import lean_prompts
-    from command_model.lean_train import left_pad
+    from command_model.lean import left_pad
     from parties.weights import public_weights
     from protocol.mpc.runner import run_local
 

@@ -152,16 +152,12 @@ def bench_transport(
     run_transport_benchmark(json_path=json_path, quick=quick)
 
 
-def _given(value: int, default: int) -> int | None:
-    """The option's value if the user changed it from its default (typer cannot tell otherwise)."""
-    return None if value == default else value
-
-
 @bench_app.command("gpt2")
 def bench_gpt2(
     config: Annotated[str, typer.Option("--config", help="Model shape: tiny, small (4x256, vocabulary 2048) or "
                                         "base (GPT-2 base: 12x768, vocabulary 50257); random weights.")] = "small",
-    prompt: Annotated[int, typer.Option("--prompt", min=1, help="Prompt length in tokens.")] = 32,
+    prompt: Annotated[int | None, typer.Option("--prompt", min=1, help="Prompt length in tokens (default 32; 75, "
+                                               "the captions' median, with a lean --model).")] = None,
     new_tokens: Annotated[int, typer.Option("--new-tokens", min=1, help="Tokens to generate.")] = 16,
     parties: Annotated[str, typer.Option("--parties", help="inprocess (3 threads) or processes (3 OS processes "
                                          "over Zenoh with mutual TLS).")] = "processes",
@@ -194,8 +190,7 @@ def bench_gpt2(
         if is_lean_dir(model):
             from parties.bench.command import DEFAULT_PROMPT_TOKENS, run_command_benchmark
 
-            given = _given(prompt, 32)
-            run_command_benchmark(model, given if given is not None else DEFAULT_PROMPT_TOKENS, batch, parties,
+            run_command_benchmark(model, prompt or DEFAULT_PROMPT_TOKENS, batch, parties,
                                   json_path or Path("bench-results/gpt2.json"))
             return
         config = str(model)
@@ -210,7 +205,7 @@ def bench_gpt2(
                                      param_hint="--public-weights")
         profiles = tuple(p.strip() for p in netem.split(",") if p.strip())
         try:
-            run_netem_benchmark(config, prompt, new_tokens, profiles, repeats,
+            run_netem_benchmark(config, prompt or 32, new_tokens, profiles, repeats,
                                 json_path or Path("bench-results/gpt2-netem.json"))
         except (ValueError, NetnsUnavailable) as exc:
             typer.echo(f"privswarm bench gpt2: {exc}", err=True)
@@ -218,7 +213,7 @@ def bench_gpt2(
         return
     from parties.bench.gpt2 import run_gpt2_benchmark
 
-    run_gpt2_benchmark(config, prompt, new_tokens, parties, public_weights,
+    run_gpt2_benchmark(config, prompt or 32, new_tokens, parties, public_weights,
                        json_path or Path("bench-results/gpt2.json"), batch=batch)
 
 

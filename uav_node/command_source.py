@@ -86,8 +86,6 @@ class _TokenizerMixin:
     tokenizer: Any
     n_positions: int
 
-    slots: int | None = None
-    """A lean command model's output slots (its prompt and slots share the positions); None for a GPT-2."""
     lean_config: Any = None
     """A lean command model's config (parties.lean_model.LeanConfig: its prompt format), None for a GPT-2."""
 
@@ -157,7 +155,6 @@ class SecureSource(_TokenizerMixin):
         self.tokenizer = load_tokenizer(Path(model_dir))
         self.vocab_size, self.n_positions = _model_shape(Path(model_dir), self.tokenizer, n_positions, vocab_size)
         self.lean_config = _lean_config(Path(model_dir))
-        self.slots = None if self.lean_config is None else self.lean_config.n_slots
         self.eos_id = self.tokenizer.convert_tokens_to_ids(EOS_TOKEN)
         self.timeout_s = timeout_s
 
@@ -170,7 +167,7 @@ class SecureSource(_TokenizerMixin):
         timings = {"tokenize": _ms(t0)}
         t1 = time.perf_counter()
         try:
-            if self.slots is not None:
+            if self.lean_config is not None:
                 out = generate_command(self.client, ids, self.vocab_size, timeout_s=self.timeout_s)
             else:  # a GPT-2 runs all its steps: no end-token stop, which would tell the parties the length
                 out = generate(self.client, ids, self.vocab_size, self._max_new(len(ids)), timeout_s=self.timeout_s)
@@ -178,7 +175,7 @@ class SecureSource(_TokenizerMixin):
             raise SourceError(f"secure generation failed: {exc}") from exc
         timings["share_wait"] = _ms(t1)
         t2 = time.perf_counter()
-        if self.slots is not None:
+        if self.lean_config is not None:
             text, generated = codec_text(out), len(out)
         else:  # the command's own length (with its end token), which only this UAV learns
             body = out[: out.index(self.eos_id)] if self.eos_id in out else out
@@ -202,8 +199,8 @@ class PlaintextSource(_TokenizerMixin):
 
         self.model, self.tokenizer = load_model(Path(model_dir), functions)
         self.lean_config = _lean_config(Path(model_dir))
-        self.slots = None if self.lean_config is None else self.lean_config.n_slots
-        self.n_positions = int(self.model.cfg.n_positions if self.slots is not None else self.model.config.n_positions)
+        lean = self.lean_config is not None
+        self.n_positions = int(self.model.cfg.n_positions if lean else self.model.config.n_positions)
         self.eos_id = self.tokenizer.convert_tokens_to_ids(EOS_TOKEN)
 
     def command(self, caption: str, state: MissionState | None = None) -> SourceResult:
@@ -213,7 +210,7 @@ class PlaintextSource(_TokenizerMixin):
         ids, truncated = self._prompt(caption)
         timings = {"tokenize": _ms(t0)}
         t1 = time.perf_counter()
-        if self.slots is not None:
+        if self.lean_config is not None:
             (out,) = lean_tokens(self.model, [ids])
             timings["generate"] = _ms(t1)
             t2 = time.perf_counter()

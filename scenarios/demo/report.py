@@ -191,8 +191,14 @@ def end_of_run_lines(m: dict) -> list[str]:
         unfinished = [f"uav-{u} {e['phase'] or 'no record'}" for u, e in sorted(mission["per_uav"].items(),
                                                                                  key=lambda kv: int(kv[0]))
                       if not e["ended"]]
-        why = run["message"] + (f"; not ended: {', '.join(unfinished)}" if unfinished else "")
-        done = f"mission not completed ({run['ended']}): {why}"
+        short = [f"uav-{u} {e['reached']}/{e['steps']}" for u, e in sorted(mission["per_uav"].items(),
+                                                                          key=lambda kv: int(kv[0]))
+                 if e["ended"] and e.get("reached", e["steps"]) < e["steps"]]
+        why = run["message"] + (f"; not ended: {', '.join(unfinished)}" if unfinished else "") + \
+            (f"; steps flown before the end: {', '.join(short)}" if short else "")
+        # run["ended"] "completed" says only that every node ended; the plan may still not have been flown
+        done = f"mission not completed: {why}" if run["ended"] == "completed" else \
+            f"mission not completed ({run['ended']}): {why}"
     d = m["decision_ms"]
     cycle = ("decision cycle: no cycle sent a command" if not d.get("n") else
              f"decision cycle: median {d['median'] / 1000:.2f} s, p95 {d['p95'] / 1000:.2f} s over {d['n']} cycles")

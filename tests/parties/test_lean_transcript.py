@@ -112,3 +112,49 @@ def test_land_and_move_give_every_party_the_same_transcript():
     assert rounds_land == rounds_move
     for party in range(3):
         assert view_land[party] == view_move[party], f"party {party} sees a different transcript"
+
+
+def test_a_gpt2_without_the_end_token_stop_gives_the_same_transcript_for_any_prompt():
+    """The shipped GPT-2's deployed path (all max_new_tokens steps, no eos_id): the transcript is the prompt
+    length's; with the stop it would not be (the test checks that the stop is caught)."""
+    from transformers import GPT2Config, GPT2LMHeadModel
+
+    from parties.gpt2 import GPT2Shape, SecureGPT2
+
+    torch.manual_seed(4)
+    hf = GPT2LMHeadModel(GPT2Config(n_layer=1, n_embd=32, n_head=2, vocab_size=40, n_positions=32,
+                                    initializer_range=0.2)).eval()
+    weights = {k: v.detach().double() for k, v in hf.state_dict().items() if not k.endswith((".attn.bias",
+                                                                                            ".attn.masked_bias"))}
+    shape = GPT2Shape.from_hf(hf.config)
+
+    def run(ids: list[int], eos: int | None):
+        hub = InMemoryHub()
+        frames: list[tuple[int, int, tuple]] = []
+        hub.taps.append(lambda frm, to, frame: frames.append((frm, to, _header(frame))))
+
+        def prog(p):
+            torch.set_num_threads(1)
+            shared = {k: io.share_from_party(p, 0, v, v.shape) for k, v in weights.items()}
+            onehot = torch.nn.functional.one_hot(torch.tensor([ids]), 40).to(torch.int64)
+            x = io.share_from_party(p, 1, onehot, onehot.shape, frac=0)
+            out = SecureGPT2(p, shape, shared).generate(x, [len(ids)], 5, eos_id=eos, stop_at_eos=eos is not None)
+            return io.reveal(out)[0].tolist()
+
+        tokens = run_local(prog, hub=hub, timeout_s=600)[0]
+        return {to: {frm: [f for s, t, f in frames if t == to and s == frm] for frm in range(3)} for to in range(3)}, \
+            tokens
+
+    a, b = [3, 9, 27, 1, 5], [30, 2, 2, 17, 8]
+    view_a, tokens_a = run(a, None)
+    view_b, tokens_b = run(b, None)
+    assert tokens_a != tokens_b and view_a == view_b
+    # the end-token stop makes the transcript depend on the output: stop at a's second token
+    stop_a, _ = run(a, tokens_a[1])
+    stop_b, tokens_stop_b = run(b, tokens_a[1])
+    assert tokens_a[1] not in tokens_b[:2] and stop_a != stop_b
+
+
+def _header(frame: bytes) -> tuple:
+    h = framing.HEADER.unpack_from(frame, 0)
+    return h[9].rstrip(b"\0").decode(), h[2], tuple(h[10:10 + h[3]]), len(frame)
