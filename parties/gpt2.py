@@ -126,17 +126,10 @@ class SecureGPT2:
     _wte_t: Weight | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
-        if self.limb_cache is None:
-            self.limb_cache = RightLimbCache()
-        for name, w in self.weights.items():
-            if isinstance(w, AShare) and name.endswith(RIGHT_OPERANDS):
-                self.limb_cache.attach(name, w)
+        self.limb_cache = attach_limbs(self.weights, self.limb_cache, RIGHT_OPERANDS)
 
     def w(self, name: str) -> Weight:
-        try:
-            return self.weights[name]
-        except KeyError:
-            raise ProtocolError(f"model weights lack '{name}'") from None
+        return weight(self.weights, name)
 
     # -- pieces ---------------------------------------------------------------------
     def embed(self, onehot: AShare, positions: torch.Tensor) -> AShare:
@@ -297,6 +290,23 @@ class SecureGPT2:
             if stop:
                 break
         return cat(ids, dim=1)
+
+
+def attach_limbs(weights: dict[str, Weight], cache: RightLimbCache | None, suffixes: tuple[str, ...]
+                 ) -> RightLimbCache:
+    """The cache (a new one if None) with the limbs of every shared matrix whose name ends with one of `suffixes`."""
+    cache = RightLimbCache() if cache is None else cache
+    for name, w in weights.items():
+        if isinstance(w, AShare) and name.endswith(suffixes):
+            cache.attach(name, w)  # a matrix only: attach leaves anything else as it is
+    return cache
+
+
+def weight(weights: dict[str, Weight], name: str) -> Weight:
+    try:
+        return weights[name]
+    except KeyError:
+        raise ProtocolError(f"model weights lack '{name}'") from None
 
 
 def _last(x: AShare, mean: AShare | None) -> tuple[AShare, AShare | None]:

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 
 import torch
 
+from parties.gpt2 import attach_limbs, weight
 from parties.lean_model import ATTN_SCALE_BITS, LeanConfig, layout
 from protocol.mpc import approx, arith, compare, nonlinear
 from protocol.mpc.arith import RightLimbCache
@@ -65,17 +66,10 @@ class SecureLean:
     step_rounds: list[tuple[str, int]] = field(default_factory=list, repr=False)
 
     def __post_init__(self) -> None:
-        if self.limb_cache is None:
-            self.limb_cache = RightLimbCache()
-        for name, w in self.weights.items():
-            if isinstance(w, AShare) and name.endswith(RIGHT_OPERANDS) and w.dim() == 2:
-                self.limb_cache.attach(name, w)
+        self.limb_cache = attach_limbs(self.weights, self.limb_cache, RIGHT_OPERANDS)
 
     def w(self, name: str) -> Weight:
-        try:
-            return self.weights[name]
-        except KeyError:
-            raise ProtocolError(f"model weights lack '{name}'") from None
+        return weight(self.weights, name)
 
     @property
     def frac(self) -> int:

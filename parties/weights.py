@@ -346,7 +346,25 @@ def _checkpoint_files(model_dir: Path) -> list[Path]:
     raise WeightError(f"{model_dir} has no {SAFETENSORS_FILE} (nor {SAFETENSORS_INDEX_FILE})")
 
 
-class _Checkpoint:
+class _Encodable:
+    """A checked model directory: its weight specs in order, each read as float64 by `get`."""
+
+    specs: list[tuple[str, tuple[int, ...]]]
+
+    def get(self, name: str) -> torch.Tensor:
+        raise NotImplementedError
+
+    def encoded(self, frac: int) -> Iterator[tuple[str, torch.Tensor]]:
+        for name, _ in self.specs:
+            w = self.get(name)
+            try:
+                yield name, encode(w, frac)
+            except ValueError as exc:
+                raise WeightError(f"weight {name} cannot be encoded (max |w| = {float(w.abs().max()):.4g}): "
+                                  f"{exc}") from None
+
+
+class _Checkpoint(_Encodable):
     """A validated GPT-2 checkpoint whose tensors are read lazily (memory-mapped) one at a time."""
 
     def __init__(self, model_dir: str | os.PathLike) -> None:
@@ -423,14 +441,6 @@ class _Checkpoint:
         handle, key = self._tensors[name]
         return handle.get_tensor(key).to(torch.float64)
 
-    def encoded(self, frac: int) -> Iterator[tuple[str, torch.Tensor]]:
-        for name, _ in self.specs:
-            w = self.get(name)
-            try:
-                yield name, encode(w, frac)
-            except ValueError as exc:
-                raise WeightError(f"weight {name} cannot be encoded (max |w| = {float(w.abs().max()):.4g}): "
-                                  f"{exc}") from None
 
 
 def _is_lean_dir(model_dir: Path) -> bool:
@@ -439,7 +449,7 @@ def _is_lean_dir(model_dir: Path) -> bool:
     return is_lean_dir(model_dir)
 
 
-class _LeanCheckpoint:
+class _LeanCheckpoint(_Encodable):
     """A lean command model directory (parties.lean_model.save): config.json and model.safetensors, checked."""
 
     def __init__(self, model_dir: str | os.PathLike) -> None:
@@ -474,14 +484,6 @@ class _LeanCheckpoint:
     def get(self, name: str) -> torch.Tensor:
         return self._handle.get_tensor(name).to(torch.float64)
 
-    def encoded(self, frac: int) -> Iterator[tuple[str, torch.Tensor]]:
-        for name, _ in self.specs:
-            w = self.get(name)
-            try:
-                yield name, encode(w, frac)
-            except ValueError as exc:
-                raise WeightError(f"weight {name} cannot be encoded (max |w| = {float(w.abs().max()):.4g}): "
-                                  f"{exc}") from None
 
 
 def load_hf_gpt2(model_dir: str | os.PathLike) -> tuple[ModelConfig, dict[str, torch.Tensor]]:

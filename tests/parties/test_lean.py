@@ -89,9 +89,9 @@ def test_export_round_trips_the_float_model():
     assert torch.allclose(clone(ids, lengths), before, atol=1e-4)
 
 
-def test_secure_logits_match_the_float_mirror():
-    m = tiny(2)
-    ids, lengths = padded_prompts([7, 4, 1], m.cfg.vocab_size, 2)
+def logit_error(m: LeanCommandModel, lengths: list[int], seed: int) -> tuple[float, float]:
+    """The secure logits' max abs error against the float model on one batch, and the largest |logit|."""
+    ids, lengths = padded_prompts(lengths, m.cfg.vocab_size, seed)
     with torch.no_grad():
         want = plain_logits(m, ids, lengths)
 
@@ -100,7 +100,12 @@ def test_secure_logits_match_the_float_mirror():
 
     got = secure_run(m, ids, lengths, body)[0]
     err, top = float((got - want).abs().max()), float(want.abs().max())
-    print(f"max abs logit error {err:.2e} (|logit| up to {top:.2f})")
+    print(f"{m.cfg.attention}/{m.cfg.mlp}: max abs logit error {err:.2e} (|logit| up to {top:.2f})")
+    return err, top
+
+
+def test_secure_logits_match_the_float_mirror():
+    err, top = logit_error(tiny(2), [7, 4, 1], 2)
     assert err <= LOGIT_REL_BOUND * top
 
 
@@ -198,15 +203,5 @@ def test_relu_attention_weights_are_within_an_ulp_of_float64():
 @pytest.mark.parametrize("attention,mlp", [("softmax", "gelu"), ("relu", "gelu"), ("softmax", "relu")])
 def test_the_other_functions_match_their_float_mirrors(attention, mlp):
     """A lean model that keeps the GPT-2's softmax attention or GELU (the engine's approximations in both)."""
-    m = tiny(8, attention=attention, mlp=mlp)
-    ids, lengths = padded_prompts([6, 3], m.cfg.vocab_size, 8)
-    with torch.no_grad():
-        want = plain_logits(m, ids, lengths)
-
-    def body(sm, x, p):
-        return decode(io.reveal(sm.logits(x, lengths)), sm.frac)
-
-    got = secure_run(m, ids, lengths, body)[0]
-    err, top = float((got - want).abs().max()), float(want.abs().max())
-    print(f"{attention}/{mlp}: max abs logit error {err:.2e} (|logit| up to {top:.2f})")
+    err, top = logit_error(tiny(8, attention=attention, mlp=mlp), [6, 3], 8)
     assert err <= 1e-2 * top  # the engine's exp, reciprocal and GELU approximations, not only rounding
