@@ -64,8 +64,6 @@ def extend_for_numbers(model: lean.LeanCommandModel, tok) -> lean.LeanCommandMod
     """The model with the command encoding's tokens added to its prompt vocabulary (command_model.prompt_numbers):
     a digit pair starts as the mean of its two digits' embeddings, a negative high part also with the minus sign's,
     the other tokens (never in a prompt) at zero."""
-    import dataclasses
-
     base = len(tok)
     if model.cfg.prompt == lean.PROMPT_NUMBERS:
         return model

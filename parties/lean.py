@@ -13,7 +13,6 @@ outputs by the tournament's cost model.
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field
 
 import torch
@@ -33,9 +32,9 @@ RIGHT_OPERANDS = (".weight",)
 """Every exported matrix is a matmul's right operand; the wte one-hot product included."""
 
 
-def length_multipliers(lengths: list[int], total: int, n_slots: int) -> torch.Tensor:
-    """The public integers round(2^K / L) for every query (B, S): the scores' truncation then drops K more bits."""
-    _, _, inv_len = layout(lengths, total, n_slots)
+def length_multipliers(inv_len: torch.Tensor) -> torch.Tensor:
+    """The public integers round(2^K / L) behind layout()'s quantised 1/L (B, S): the scores' truncation then drops
+    K more bits."""
     return torch.round(inv_len * 2.0**ATTN_SCALE_BITS).to(RING_DTYPE)
 
 
@@ -61,9 +60,6 @@ class SecureLean:
     cfg: LeanConfig
     weights: dict[str, Weight]
     limb_cache: RightLimbCache | None = field(default=None, repr=False)
-    timings: list[tuple[str, float]] = field(default_factory=list, repr=False)
-    """(phase, seconds) of the last generate(): one "forward" entry (prompt to the slots' tokens)."""
-    step_rounds: list[tuple[str, int]] = field(default_factory=list, repr=False)
 
     def __post_init__(self) -> None:
         self.limb_cache = attach_limbs(self.weights, self.limb_cache, RIGHT_OPERANDS)
@@ -136,8 +132,8 @@ class SecureLean:
         if total + self.cfg.n_slots > self.cfg.n_positions:
             raise ProtocolError(f"a prompt of {total} tokens and {self.cfg.n_slots} slots exceed "
                                 f"{self.cfg.n_positions} positions")
-        positions, mask, _ = layout(lengths, total, self.cfg.n_slots)
-        mult = length_multipliers(lengths, total, self.cfg.n_slots)
+        positions, mask, inv_len = layout(lengths, total, self.cfg.n_slots)
+        mult = length_multipliers(inv_len)
         x = self.embed(onehot, positions)
         last = self.cfg.n_layer - 1
         for i in range(self.cfg.n_layer):
@@ -148,16 +144,12 @@ class SecureLean:
 
     def generate(self, onehot: AShare, lengths: list[int]) -> AShare:
         """Shared token ids (B, n_slots) at frac 0: every slot's argmax, for every request the same pass."""
-        started, rounds = time.perf_counter(), self.party.meter.total.rounds
         with self.party.label("forward"):
             logits = self.logits(onehot, lengths)
             with self.party.label("argmax"):
                 hot = compare.argmax(logits, dim=-1)  # (B, n_slots, n_out), frac 0
         index = torch.arange(self.cfg.n_out, dtype=RING_DTYPE)
-        ids = AShare(self.party, (hot.a * index).sum(-1), (hot.b * index).sum(-1), 0)
-        self.timings = [("forward", time.perf_counter() - started)]
-        self.step_rounds = [("forward", self.party.meter.total.rounds - rounds)]
-        return ids
+        return AShare(self.party, (hot.a * index).sum(-1), (hot.b * index).sum(-1), 0)
 
 
 def _public(party: Party, value: torch.Tensor, frac: int) -> AShare:

@@ -29,9 +29,14 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from parties.mpc_aware import gelu_accurate, softmax_secure
+
 MODEL_TYPE = "privswarm-lean"
 PROMPT_BPE = "bpe"
 PROMPT_NUMBERS = "bpe+numbers"
+PROMPTS = (PROMPT_BPE, PROMPT_NUMBERS)
+ATTENTIONS = ("relu", "softmax")
+MLPS = ("relu", "gelu")
 """config.json's model_type for this family (a Hugging Face GPT-2 directory says "gpt2")."""
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
@@ -61,6 +66,11 @@ class LeanConfig:
     PROMPT_NUMBERS, its numbers as command-encoding tokens (command_model.prompt_numbers). The parties do not read
     it: to them the prompt is a one-hot over vocab_size."""
     model_type: str = MODEL_TYPE
+
+    def __post_init__(self) -> None:
+        if self.attention not in ATTENTIONS or self.mlp not in MLPS or self.prompt not in PROMPTS:
+            raise ValueError(f"attention {self.attention!r}, mlp {self.mlp!r} or prompt {self.prompt!r} is not one of "
+                             f"{ATTENTIONS}, {MLPS}, {PROMPTS}")
 
     @property
     def head_dim(self) -> int:
@@ -134,8 +144,6 @@ class LeanBlock(nn.Module):
         q = q.reshape(b, -1, h, hd).transpose(1, 2)
         k, v = (z.view(b, s, h, hd).transpose(1, 2) for z in (k, v))
         if self.cfg.attention == "softmax":
-            from parties.mpc_aware import softmax_secure
-
             weights = softmax_secure((q @ k.transpose(-1, -2)) * (hd**-0.5), mask[:, None])
         else:
             scores = (q @ k.transpose(-1, -2)) * (hd**-0.5) * inv_len[:, None, :, None].to(x.dtype)
@@ -147,8 +155,6 @@ class LeanBlock(nn.Module):
         """x + MLP(scale_2 x)."""
         hidden = self.c_fc(self.scale_2 * x)
         if self.cfg.mlp == "gelu":
-            from parties.mpc_aware import gelu_accurate
-
             return x + self.c_out(gelu_accurate(hidden))
         return x + self.c_out(torch.relu(hidden))
 

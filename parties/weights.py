@@ -42,6 +42,8 @@ from typing import TYPE_CHECKING
 import torch
 from pydantic import BaseModel, ConfigDict, ValidationError
 
+from parties.lean_model import ATTENTIONS as LEAN_ATTENTIONS
+from parties.lean_model import MLPS as LEAN_MLPS
 from protocol.mpc.prg import PRG, fresh_key
 from protocol.mpc.ring import FRAC_BITS, RING_BITS, RING_DTYPE, TRUNC_SAFE_BITS, encode
 from protocol.mpc.shares import AShare
@@ -61,8 +63,6 @@ PARTY_FILE_MODE = 0o600
 NUM_PARTIES = 3
 TIED_HEAD = "lm_head.weight"
 LEAN_FAMILY = "lean"
-LEAN_ATTENTION = ("relu", "softmax")
-LEAN_MLP = ("relu", "gelu")
 LEAN_NO_EPSILON = 1.0
 """The lean model has no LayerNorm; its config's (unused) epsilon field holds this placeholder."""
 
@@ -253,9 +253,9 @@ def _check_config_values(config: ModelConfig, where: str) -> None:
             raise WeightError(f"{where}: a lean model needs n_slots >= 1 and n_out >= 2")
         if config.n_slots >= config.n_positions:
             raise WeightError(f"{where}: {config.n_slots} slots leave no position for a prompt")
-        if config.attention not in LEAN_ATTENTION or config.mlp not in LEAN_MLP:
-            raise WeightError(f"{where}: a lean model's attention is one of {LEAN_ATTENTION} and its MLP one of "
-                              f"{LEAN_MLP}, got {config.attention!r} and {config.mlp!r}")
+        if config.attention not in LEAN_ATTENTIONS or config.mlp not in LEAN_MLPS:
+            raise WeightError(f"{where}: a lean model's attention is one of {LEAN_ATTENTIONS} and its MLP one of "
+                              f"{LEAN_MLPS}, got {config.attention!r} and {config.mlp!r}")
         return
     if any(v is not None for v in (config.n_slots, config.n_out, config.attention, config.mlp)):
         raise WeightError(f"{where}: n_slots, n_out, attention and mlp belong to a lean model")

@@ -91,8 +91,9 @@ def test_two_prompts_of_one_length_give_every_party_the_same_transcript():
     g = torch.Generator().manual_seed(2)
     a = torch.randint(0, 50, (11,), generator=g).tolist()
     want = model.predict(torch.tensor([a]), [11])
+    # another output, from the first slot on (the command's kind in a real model), for a prompt of the same length
     b = next(c for c in (torch.randint(0, 50, (11,), generator=g).tolist() for _ in range(200))
-             if not torch.equal(model.predict(torch.tensor([c]), [11]), want))  # another output, the same length
+             if int(model.predict(torch.tensor([c]), [11])[0, 0]) != int(want[0, 0]))
     view_a, rounds_a, tokens_a = _transcript(model, weights, a)
     view_b, rounds_b, tokens_b = _transcript(model, weights, b)
     assert tokens_a != tokens_b and rounds_a == rounds_b
