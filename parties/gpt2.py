@@ -263,9 +263,12 @@ class SecureGPT2:
         ids: list[AShare] = []
         vocab_index = torch.arange(vocab, dtype=RING_DTYPE)
         finished = None
+        profile = self.party.profile  # a benchmark's per-round breakdown of the decode steps (None when deployed)
         for step in range(max_new_tokens):
             started, rounds, cpu = time.perf_counter(), self.party.meter.total.rounds, time.thread_time()
             process_cpu = time.process_time()
+            if profile is not None:
+                profile.start()
             with self.party.label("decode"):
                 logits = self.lm_head(hidden, mean)
                 with self.party.label("argmax"):
@@ -283,6 +286,8 @@ class SecureGPT2:
                     pos = torch.tensor([[min(n + step, last)] for n in lengths], dtype=torch.long)
                     keep = torch.cat([keep, torch.ones(bsz, 1, dtype=torch.bool)], dim=1)
                     hidden, mean = self.blocks_with_mean(self.embed(onehot, pos), keep[:, None, None, :], cache)
+            if profile is not None:
+                profile.stop()
             self.timings.append(("decode", time.perf_counter() - started))
             self.step_rounds.append(("decode", self.party.meter.total.rounds - rounds))
             self.step_cpu.append(("decode", time.thread_time() - cpu))

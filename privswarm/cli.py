@@ -179,6 +179,9 @@ def bench_gpt2(
                                                "fixed pass, a GPT-2 directory its --new-tokens decode steps. "
                                                "With a lean model --prompt defaults to 75 tokens, the captions' "
                                                "median.", file_okay=False)] = None,
+    profile: Annotated[bool, typer.Option("--profile", help="Also break each decode round down at every party: "
+                                          "compute, encode, send, wait, decode, torch calls and process CPU per "
+                                          "round (protocol.mpc.round_profile; slows the run a little).")] = False,
 ) -> None:
     """Secure GPT-2 prefill and per-token generation time, bytes and rounds by phase, beside transformers."""
     if model is not None:
@@ -214,7 +217,7 @@ def bench_gpt2(
     from parties.bench.gpt2 import run_gpt2_benchmark
 
     run_gpt2_benchmark(config, prompt or 32, new_tokens, parties, public_weights,
-                       json_path or Path("bench-results/gpt2.json"), batch=batch)
+                       json_path or Path("bench-results/gpt2.json"), batch=batch, profile=profile)
 
 
 @bench_app.command("mission")

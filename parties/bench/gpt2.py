@@ -94,7 +94,7 @@ def _op_of(path: str) -> str:
 
 
 def _party_program(party: Party, config: str, prompt_len: int, new_tokens: int, public: bool,
-                   batch: int = 1, prepared: dict | None = None) -> dict:
+                   batch: int = 1, prepared: dict | None = None, profile: bool = False) -> dict:
     """One party's run.  `prepared` (separate processes): {"model_dir", "share_dir"} written by the model owner
     beforehand, so each party loads only its own share file (or, public, the model), as the daemons do, and its
     peak RSS is a deployed party's; without it every party rebuilds the model and party 0 shares it online."""
@@ -124,6 +124,10 @@ def _party_program(party: Party, config: str, prompt_len: int, new_tokens: int, 
     from transformers import GPT2Config
 
     secure = SecureGPT2(party, GPT2Shape.from_hf(GPT2Config(**bench_shape(config))), shared)
+    if profile:
+        from protocol.mpc.round_profile import RoundProfile
+
+        party.profile = RoundProfile()
     before = {k: (v.rounds, v.bytes_sent) for k, v in party.meter.by_label.items()}
     tokens = secure.generate(prompt, [prompt_len] * batch, new_tokens)
     by_phase: dict[str, dict[str, int]] = {}
@@ -148,6 +152,7 @@ def _party_program(party: Party, config: str, prompt_len: int, new_tokens: int, 
         "by_op": by_op,
         "tokens": revealed.tolist(),
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "round_profile": party.profile.per_round_us() if party.profile is not None else None,
     }
 
 
@@ -184,11 +189,12 @@ def _process_entry(spec: dict, stack: contextlib.ExitStack) -> dict:
     session, presence = open_party_session(spec, stack, party, spec["addresses"], tls=True)
     return run_party(session, DEPLOYMENT, bytes.fromhex(spec["sid"]), party, _party_program, spec["config"],
                      spec["prompt"], spec["new_tokens"], spec["public"], spec["batch"], spec.get("prepared"),
-                     presence=presence, timeout_s=900.0)
+                     spec.get("profile", False), presence=presence, timeout_s=900.0)
 
 
 def run_gpt2_benchmark(config: str = "small", prompt_len: int = 32, new_tokens: int = 16, parties: str = "processes",
-                       public_weights: bool = False, json_path: Path | None = None, batch: int = 1) -> dict:
+                       public_weights: bool = False, json_path: Path | None = None, batch: int = 1,
+                       profile: bool = False) -> dict:
     """`config` is a shape name (random weights) or a saved GPT-2 directory (e.g. command_model/default)."""
     if config not in CONFIGS and not is_model_dir(config):
         raise ValueError(f"unknown config '{config}' (choose from {sorted(CONFIGS)} or give a model directory)")
@@ -201,7 +207,8 @@ def run_gpt2_benchmark(config: str = "small", prompt_len: int = 32, new_tokens: 
     if parties == "inprocess":
         from protocol.mpc.runner import run_local
 
-        results = run_local(_party_program, config, prompt_len, new_tokens, public_weights, batch, timeout_s=900.0)
+        results = run_local(_party_program, config, prompt_len, new_tokens, public_weights, batch, None, profile,
+                            timeout_s=900.0)
     elif parties == "processes":
         from protocol.bench.processes import dev_pki, free_addresses, run_party_processes
         from protocol.mpc.party import new_session_id
@@ -212,12 +219,14 @@ def run_gpt2_benchmark(config: str = "small", prompt_len: int = 32, new_tokens: 
             addresses, sid = free_addresses(3), new_session_id().hex()
             specs = [{"party": i, "addresses": addresses, "sid": sid, "pki": pki, "config": config,
                       "prompt": prompt_len, "new_tokens": new_tokens, "public": public_weights, "batch": batch,
-                      "prepared": prepared} for i in range(3)]
+                      "prepared": prepared, "profile": profile} for i in range(3)]
             results = run_party_processes("parties.bench.gpt2:_process_entry", specs, Path(tmp), timeout_s=3600.0)
     else:
         raise ValueError("parties must be 'inprocess' or 'processes'")
     plain = _plaintext(config, prompt_len, new_tokens, batch)
     report = _summarise(config, prompt_len, new_tokens, parties, public_weights, results, plain)
+    if profile:
+        report["round_profile_decode"] = [r["round_profile"] for r in results]
     report["wall_s"] = time.perf_counter() - started
     _print(report)
     return write_report(report, json_path)
@@ -235,6 +244,12 @@ def _prepare_weights(config: str, tmp: Path, public: bool) -> dict[str, str]:
     if not public:
         share_model(model_dir, share_dir)
     return {"model_dir": str(model_dir), "share_dir": str(share_dir)}
+
+
+def _per_round_us(seconds: list[float], rounds: list[int]) -> float | None:
+    """The median over steps of a step's seconds over its rounds, in microseconds (None without a full step)."""
+    values = [t / n * 1e6 for t, n in zip(seconds, rounds, strict=True)]
+    return statistics.median(values) if values else None
 
 
 def _summarise(config, prompt_len, new_tokens, parties, public, results, plain) -> dict:
@@ -276,6 +291,10 @@ def _summarise(config, prompt_len, new_tokens, parties, public, results, plain) 
         "rounds_per_command": sum(n for _, n in results[0]["step_rounds"]),
         "bytes_per_command": command_bytes / batch,
         "wall_s_per_command": prefill + sum(decode),
+        # issue 30's keys: a full decode step's wall time over its rounds (the slowest party's step, median over
+        # steps), and the busiest party's process CPU (every thread: engine, zenoh, callbacks) per round
+        "wall_us_per_round_decode": _per_round_us(decode[:-1], full_steps),
+        "cpu_us_per_round_decode_busiest": _per_round_us(pcpu[1:-1], full_steps),
         "config": {"name": config, **bench_shape(config)},
         "prompt_tokens": prompt_len,
         "batch": len(results[0]["tokens"]),
@@ -326,6 +345,16 @@ def _print(report: dict) -> None:
     for k, v in s["by_phase"].items():
         b = v["bytes_per_party"]
         print(f"{k:24s} {v['rounds']:7d} {b[0] / 1e6:11.2f} {b[1] / 1e6:11.2f} {b[2] / 1e6:11.2f}")
+    if report["wall_us_per_round_decode"] is not None:
+        print(f"per decode round: {report['wall_us_per_round_decode']:.0f} us wall (median over full steps), "
+              f"{report['cpu_us_per_round_decode_busiest']:.0f} us process CPU at the busiest party")
+    for k, prof in enumerate(report.get("round_profile_decode") or []):
+        if k == 0:
+            print(f"{'decode round, us':18s} {'compute':>8s} {'encode':>7s} {'send':>7s} {'wait':>7s} {'decode':>7s} "
+                  f"{'wall':>7s} {'cpu':>7s} {'torch calls':>11s}  (profiled: slower than above)")
+        print(f"party {k:<12d} {prof['compute_us']:8.0f} {prof['encode_us']:7.0f} {prof['send_us']:7.0f} "
+              f"{prof['wait_us']:7.0f} {prof['decode_us']:7.0f} {prof['wall_us']:7.0f} {prof['process_cpu_us']:7.0f} "
+              f"{prof['torch_calls_per_round']:11.1f}")
     print(f"{'per full decode step':28s} {'rounds':>7s} {'kB all parties':>15s}")
     for k, v in s["per_token_by_op"].items():
         print(f"{k:28s} {v['rounds']:7.1f} {v['bytes_all_parties'] / 1e3:15.1f}")

@@ -59,7 +59,10 @@ KiB, MiB = 1024, 1024 * 1024
 SIZES = [1 * KiB, 64 * KiB, 1 * MiB, 16 * MiB]
 LINKS = ("tls", "tcp")
 MUL_OPS = (("mul", "mul (no trunc)"), ("mul_trunc", "mul + trunc"))
-LATENCY_TARGET_US = 250.0
+LATENCY_TARGET_US = 150.0
+"""Issue 30: a 1-element secure mul round trip with TLS at most 150 us (MP-SPDZ's replicated-ring party: 46-61 us a
+round on localhost), and at most PINGPONG_RATIO_TARGET times the raw zenoh ping-pong of the same run."""
+PINGPONG_RATIO_TARGET = 3.0
 RATIO_TARGET = 0.70
 
 
@@ -104,7 +107,35 @@ def _mul_latency_program(party, n: int, warmup: int) -> dict:
         got = float(decode(io.reveal(z), z.frac)[0])
         out[name] = {"times_s": times, "rounds": (after.rounds - before.rounds) / n, "cpu_s_per_op": cpu_s / n,
                      "abs_error": abs(got - float(xv[0] * yv[0]))}
+    bench._barrier(party)
+    out["pingpong"] = _raw_pingpong(party, n, warmup)
     return out
+
+
+PINGPONG_BYTES = 8
+"""The raw ping-pong's payload: one int64, the size of a 1-element share (the mul's frames add the 88-byte header)."""
+
+
+def _raw_pingpong(party, n: int, warmup: int) -> dict:
+    """Round trips of PINGPONG_BYTES between party 0 and party 1 on the session's own transport (no framing, no
+    engine), timed at party 0; party 2 idles, as a mul's third party does between its rounds. The floor a round
+    is measured against: the same processes, links and zenoh sessions as the secure mul."""
+    tr, payload = party.transport, b"\x01" * PINGPONG_BYTES
+    times: list[float] = []
+    cpu_start = 0.0
+    for i in range(warmup + n):
+        if i == warmup:
+            cpu_start = time.process_time()
+        if party.index == 0:
+            start = time.perf_counter()
+            tr.send(1, payload)
+            tr.recv(1, 60.0, "pingpong")
+            if i >= warmup:
+                times.append(time.perf_counter() - start)
+        elif party.index == 1:
+            tr.recv(0, 60.0, "pingpong")
+            tr.send(0, payload)
+    return {"times_s": times, "cpu_s_per_op": (time.process_time() - cpu_start) / n}
 
 
 def _recv_exact(sock: socket.socket, view: memoryview) -> None:
@@ -209,6 +240,9 @@ def _transport_party(spec: dict, stack: contextlib.ExitStack) -> dict:
                                   _mul_latency_program, settings["mul_n"], settings["mul_warmup"],
                                   presence=presence, timeout_s=60.0)
     cpu = {link: {key: got["cpu_s_per_op"] for key, got in ops.items()} for link, ops in latency.items()}
+    for ops in latency.values():  # the ping-pong's times are party 0's; the others keep only their CPU
+        if party != 0:
+            ops["pingpong"]["times_s"] = []
     if party == 2:
         return {"latency_cpu": cpu}
 
@@ -300,6 +334,14 @@ def run_transport_benchmark(json_path: Path | None = None, quick: bool = False) 
                 "cpu_us_per_round_all_parties": sum(cpu_us) / got["rounds"],
             })
 
+    pingpong = {}
+    for link in LINKS:
+        us = sorted(t * 1e6 for t in measured["latency"][link]["pingpong"]["times_s"])
+        pingpong[link] = {"median_us": statistics.median(us), "p99_us": _percentile(us, 0.99), "min_us": us[0],
+                          "n": len(us), "cpu_us_per_op_by_party": [c[link]["pingpong"] * 1e6 for c in cpu_by_party]}
+    for row in secure_mul:
+        row["over_pingpong"] = row["median_us"] / pingpong[row["link"]]["median_us"]
+
     throughput = []
     for size in SIZES:
         n = _frames(size, settings)
@@ -314,9 +356,12 @@ def run_transport_benchmark(json_path: Path | None = None, quick: bool = False) 
 
     at_1mib = next(r for r in throughput if r["size_bytes"] == MiB)
     tls_mul = next(r for r in secure_mul if r["link"] == "tls" and r["op"] == MUL_OPS[0][1])
+    mul_over_pingpong = tls_mul["median_us"] / pingpong["tls"]["median_us"]
     targets = [
         {"target": f"median 1-element secure mul round trip <= {LATENCY_TARGET_US:.0f} us with TLS",
          "value": tls_mul["median_us"], "unit": "us", "met": tls_mul["median_us"] <= LATENCY_TARGET_US},
+        {"target": f"TLS 1-element mul median <= {PINGPONG_RATIO_TARGET:.0f}x the raw zenoh ping-pong of the run",
+         "value": mul_over_pingpong, "unit": "ratio", "met": mul_over_pingpong <= PINGPONG_RATIO_TARGET},
         {"target": f"1 MiB throughput >= {RATIO_TARGET:.0%} of plain TCP (zenoh TLS / plain TCP)",
          "value": at_1mib["tls_over_plain"], "unit": "ratio", "met": at_1mib["tls_over_plain"] >= RATIO_TARGET},
         {"target": f"1 MiB throughput >= {RATIO_TARGET:.0%} of plain TCP (zenoh TCP / plain TCP)",
@@ -327,6 +372,10 @@ def run_transport_benchmark(json_path: Path | None = None, quick: bool = False) 
         "quick": quick,
         "settings": settings,
         "secure_mul": secure_mul,
+        # issue 30's keys: the TLS ping-pong's median round trip and the TLS 1-element mul's median over it
+        "raw_zenoh_pingpong_us": pingpong["tls"]["median_us"],
+        "mul_over_pingpong": mul_over_pingpong,
+        "raw_pingpong": pingpong,
         "throughput": throughput,
         "ratio_zenoh_over_plain_at_1mib": {"tls": at_1mib["tls_over_plain"], "tcp": at_1mib["tcp_over_plain"]},
         "targets": targets,
@@ -354,6 +403,12 @@ def _print_table(report: dict) -> None:
     for r in report["secure_mul"]:
         print(f"{r['link']:5s} {r['op']:16s} {r['rounds']:6.0f} {r['median_us']:10.1f} {r['p99_us']:9.1f} "
               f"{r['mean_us']:9.1f} {r['min_us']:8.1f} {r['cpu_us_per_round_all_parties']:25.1f}")
+    for link, pp in report["raw_pingpong"].items():
+        print(f"{link:5s} {'raw ping-pong':16s} {'-':>6s} {pp['median_us']:10.1f} {pp['p99_us']:9.1f} {'':>9s} "
+              f"{pp['min_us']:8.1f} {sum(pp['cpu_us_per_op_by_party']):25.1f}")
+    print(f"  raw ping-pong: {PINGPONG_BYTES} bytes party 0 -> 1 -> 0 on the same sessions, no engine; "
+          "mul median over it: " + ", ".join(f"{r['link']} {r['op']} {r['over_pingpong']:.2f}x"
+                                             for r in report["secure_mul"]))
     print("  CPU us/round: process time of the three party processes (every thread: Python, zenoh's tx/rx, "
           "callbacks),\n  summed, per round: on C cores a round takes at least this / C of wall time")
     print(f"\nthroughput party 0 -> party 1 (frames back to back until answered; median of {s['trials']} "

@@ -22,6 +22,7 @@ from protocol.mpc import framing
 from protocol.mpc.errors import ProtocolError
 from protocol.mpc.meter import Meter
 from protocol.mpc.prg import KEY_BYTES, NONCE_BYTES, PRG, private_prg
+from protocol.mpc.round_profile import RoundProfile
 from protocol.mpc.transport import NUM_PARTIES, Transport
 
 DEFAULT_TIMEOUT_S = 30.0
@@ -72,6 +73,8 @@ class Party:
         self.prg_prev: PRG | None = None  # key K(i-1, i), shared with party i-1
         self.prg_private: PRG = private_prg()
         self._op_counter = 0
+        self.profile: RoundProfile | None = None
+        """A benchmark's per-round breakdown (protocol.mpc.round_profile); None on deployed paths."""
 
     def __repr__(self) -> str:
         return f"Party({self.index}, session={self.session_id.hex()[:8]})"
@@ -149,6 +152,8 @@ class Party:
         receive), so all parties count the same rounds.  Each received frame is
         validated against the expected shape and dtype before use.
         """
+        if self.profile is not None and self.profile.active:
+            return self._exchange_profiled(sends, expect, self.profile)
         label = self.meter.current
         sent: dict[int, int] = {}
         for to, tensor in sends.items():
@@ -178,4 +183,31 @@ class Party:
                 dtype=dtype,
             )
             self._recv_seq[frm] += 1
+        return received
+
+    def _exchange_profiled(self, sends: dict[int, torch.Tensor], expect: dict[int, tuple[tuple[int, ...], torch.dtype]],
+                           prof: RoundProfile) -> dict[int, torch.Tensor]:
+        """exchange() with each phase timed (the same frames, checks and counts)."""
+        label = self.meter.current
+        t = prof.begin_round()
+        sent: dict[int, int] = {}
+        for to, tensor in sends.items():
+            frame = framing.encode_frame(tensor, session_id=self.session_id, seq=self._send_seq[to],
+                                         sender=self.index, receiver=to, label=label)
+            t = prof.phase("encode", t)
+            self._send_seq[to] += 1
+            self.transport.send(to, frame)
+            t = prof.phase("send", t)
+            sent[to] = len(frame) - framing.HEADER_BYTES
+        self.meter.record_round(sent)
+        received: dict[int, torch.Tensor] = {}
+        for frm, (shape, dtype) in expect.items():
+            frame = self.transport.recv(frm, self.timeout_s, label)
+            t = prof.phase("wait", t)
+            received[frm] = framing.decode_frame(frame, session_id=self.session_id, seq=self._recv_seq[frm],
+                                                 sender=frm, receiver=self.index, label=label,
+                                                 shape=tuple(shape), dtype=dtype)
+            t = prof.phase("decode", t)
+            self._recv_seq[frm] += 1
+        prof.end_round()
         return received

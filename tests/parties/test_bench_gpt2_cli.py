@@ -37,3 +37,20 @@ def test_bench_gpt2_refuses_a_batch_with_netem():
                          capture_output=True, text=True, timeout=120)
     assert run.returncode == 2
     assert "--batch" in run.stderr
+
+
+def test_bench_gpt2_profile_breaks_each_decode_round_down_at_every_party(tmp_path):
+    out = tmp_path / "gpt2.json"
+    run = subprocess.run([script("privswarm"), "bench", "gpt2", "--config", "tiny", "--prompt", "4", "--new-tokens",
+                          "3", "--parties", "processes", "--profile", "--json", str(out)],
+                         capture_output=True, text=True, timeout=600, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert run.returncode == 0, run.stderr[-2000:]
+    report = json.loads(out.read_text())
+    assert report["wall_us_per_round_decode"] > 0 and report["cpu_us_per_round_decode_busiest"] > 0
+    profiles = report["round_profile_decode"]
+    assert len(profiles) == 3
+    rounds = report["rounds_per_command"] - report["rounds_prefill"]  # every decode step was profiled
+    for prof in profiles:
+        assert prof["rounds"] == rounds
+        assert prof["torch_calls_per_round"] > 1 and prof["wait_us"] > 0 and prof["compute_us"] > 0
+    assert "decode round, us" in run.stdout

@@ -59,7 +59,13 @@ def test_bench_transport_quick(tmp_path):
         for key in ("zenoh_tls_mib_s", "zenoh_tcp_mib_s", "plain_tcp_mib_s", "tls_over_plain", "tcp_over_plain"):
             assert r[key] > 0, key
     assert set(report["ratio_zenoh_over_plain_at_1mib"]) == {"tls", "tcp"}
-    assert len(report["targets"]) == 3 and all(isinstance(t["met"], bool) for t in report["targets"])
+    assert len(report["targets"]) == 4 and all(isinstance(t["met"], bool) for t in report["targets"])
+    # the same run's raw ping-pong between the same processes, and the mul's ratio over it (issue 30's keys)
+    pp = report["raw_pingpong"]["tls"]
+    assert pp["n"] == report["settings"]["mul_n"] and 0 < pp["min_us"] <= pp["median_us"] <= pp["p99_us"]
+    assert report["raw_zenoh_pingpong_us"] == pp["median_us"]
+    tls_mul = next(r for r in report["secure_mul"] if (r["link"], r["op"]) == ("tls", "mul (no trunc)"))
+    assert report["mul_over_pingpong"] == pytest.approx(tls_mul["median_us"] / pp["median_us"])
 
 
 @pytest.mark.parametrize("parties", ["inprocess", "processes"])
