@@ -84,7 +84,9 @@ class DaemonConfig(BaseModel):
     max_batch: Annotated[int, Field(ge=1, le=256)] = 8
     arrival_deadline_s: Annotated[float, Field(gt=0, le=3600)] = DEFAULT_ARRIVAL_DEADLINE_S
     batch_window_s: Annotated[float, Field(ge=0, le=10)] = Field(
-        0.0, description="how long the leader holds a ready request for others to join its batch")
+        0.0, description="at most how long the leader holds a ready request for others to join its batch; a batch "
+        "starts sooner, with no idle wait, once every client of the previous batch has asked again "
+        "(parties.schedule)")
     model_shares: Path | None = Field(None, description="share directory from `privswarm model share` (serves "
                                       "command.generate for a lean command model, gpt2.generate for a GPT-2)")
     model_hash: Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")] | None = Field(
@@ -461,7 +463,8 @@ class PartyDaemon:
             if self._scheduler is None or msg.digest is None:
                 return
             for rid in msg.request_ids:
-                self._scheduler.note(sender, rid, msg.digest)
+                own = self._pending.get(rid) if sender == self.index else None
+                self._scheduler.note(sender, rid, msg.digest, client=own[0].client if own is not None else None)
         elif msg.type == "run":
             if sender != LEADER or msg.session_id is None:
                 log.warning(_kv(event="control_rejected", reason="run order not from the leader"))

@@ -7,6 +7,12 @@ ready once all three digests are in and equal, and runs in the order it became
 ready.  A request whose digests differ (the client sent the parties different
 public metadata) or that not every party received within the deadline is
 rejected.  Nothing secret reaches the scheduler.
+
+When a batch starts: at once if it is full, or once every client of the previous batch (its cohort, public:
+the leader authenticates every client) has a ready request again, or once the oldest ready request has waited
+`batch_window_s`. So a swarm that asks every decision cycle shares one session without idle time: the batch
+starts when its last member's request is ready, not a fixed window later, and the window only bounds the wait
+for a member that stopped asking (landed, lost its link) or for the first cycle.
 """
 
 from __future__ import annotations
@@ -42,11 +48,17 @@ class Scheduler:
         self._rejected: list[tuple[str, str]] = []
         self._done: set[str] = set()
         self._last_finished = -float("inf")
+        self._clients: dict[str, str] = {}  # request id -> its client, as the leader authenticated it
+        self._cohort: frozenset[str] = frozenset()  # the clients of the last batch
 
-    def note(self, party: int, request_id: str, digest: str, now: float | None = None) -> None:
-        """Party `party` holds a valid part of `request_id` with this public digest."""
+    def note(self, party: int, request_id: str, digest: str, now: float | None = None,
+             client: str | None = None) -> None:
+        """Party `party` holds a valid part of `request_id` with this public digest (and, from the leader's own
+        part, the client that sent it)."""
         if party not in range(NUM_PARTIES):
             raise ValueError(f"no party {party}")
+        if client is not None and request_id not in self._done:
+            self._clients[request_id] = client
         if request_id in self._done:
             # A late part of a request already run or rejected: reject it again, so that the party holding it
             # drops it (it would otherwise wait at that party forever, counted in its client's requests in flight).
@@ -66,6 +78,7 @@ class Scheduler:
 
     def _reject(self, request_id: str, reason: str) -> None:
         self._done.add(request_id)
+        self._clients.pop(request_id, None)
         self._rejected.append((request_id, reason))
 
     def withdraw(self, request_ids, reason: str) -> None:
@@ -98,8 +111,9 @@ class Scheduler:
             entry.first_seen = max(entry.first_seen, self._last_finished)
 
     def next_batch(self, now: float | None = None) -> list[str]:
-        """The next requests to run together: up to max_batch, once the oldest ready one has waited
-        batch_window_s, counted from when it became ready or the last session ended, whichever is later.
+        """The next requests to run together: up to max_batch, once the batch is full, or every client of the
+        previous batch has a ready request, or the oldest ready one has waited batch_window_s, counted from
+        when it became ready or the last session ended, whichever is later.
 
         So requests of a swarm arriving together share one session, and a request that became ready while
         a session ran waits for that session's clients to ask again: otherwise a swarm splits into two
@@ -108,13 +122,17 @@ class Scheduler:
             return []
         now = time.monotonic() if now is None else now
         since = max(next(iter(self._ready.values())), self._last_finished)
-        if len(self._ready) < self.max_batch and now - since < self.batch_window_s:
+        waiting = {self._clients.get(r) for r in self._ready}
+        cohort_back = bool(self._cohort) and self._cohort <= waiting
+        if len(self._ready) < self.max_batch and not cohort_back and now - since < self.batch_window_s:
             return []
         batch = []
         while self._ready and len(batch) < self.max_batch:
             request_id, _ = self._ready.popitem(last=False)
             self._done.add(request_id)
             batch.append(request_id)
+        clients = {self._clients.pop(r, None) for r in batch} - {None}
+        self._cohort = frozenset(clients)  # type: ignore[arg-type]
         return batch
 
     def take_rejections(self) -> list[tuple[str, str]]:

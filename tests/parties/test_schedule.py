@@ -123,3 +123,50 @@ def test_a_withdrawn_request_is_rejected_and_never_scheduled():
     assert s.next_batch(now=10.0) == ["b"]
     s.withdraw(["b"], "too late")  # already run: nothing to reject
     assert s.take_rejections() == []
+
+
+def _ready(s: Scheduler, rid: str, client: str, now: float) -> None:
+    for p in (1, 2, 0):  # the leader's own part (party 0) names the client
+        s.note(p, rid, "x", now=now, client=client if p == 0 else None)
+
+
+def test_a_swarm_asking_every_cycle_starts_when_its_last_member_asks_not_a_window_later():
+    """Four UAVs ask at fixed offsets (0, 30, 60, 90 ms) after each batch ends; a batch takes 2 s."""
+    window, offsets, session_s = 0.5, (0.0, 0.03, 0.06, 0.09), 2.0
+    s = Scheduler(max_batch=8, batch_window_s=window)
+    clients = [f"uav-{k}" for k in range(4)]
+    t, starts, waits = 0.0, [], []
+    for cycle in range(4):
+        arrivals = {f"{c}-{cycle}": t + off for c, off in zip(clients, offsets, strict=True)}
+        clock = t
+        batch: list[str] = []
+        for rid, at in sorted(arrivals.items(), key=lambda kv: kv[1]):  # the leader polls as each part comes
+            clock = at
+            _ready(s, rid, rid.rsplit("-", 1)[0], at)
+            batch = s.next_batch(now=clock)
+            if batch:
+                break
+        if not batch:
+            clock = max(arrivals.values()) + window
+            batch = s.next_batch(now=clock)
+        assert sorted(batch) == sorted(arrivals), f"cycle {cycle}: the swarm split: {batch}"
+        starts.append(clock)
+        waits.append(clock - max(arrivals.values()))
+        s.batch_finished(now=clock + session_s)
+        t = clock + session_s
+    assert waits[0] == window  # the first cycle has no cohort yet: the window lets the swarm gather
+    assert waits[1:] == [0.0, 0.0, 0.0]  # then each batch starts the moment its last member's request is ready
+
+
+def test_a_cohort_member_that_stops_asking_delays_the_rest_by_at_most_the_window():
+    s = Scheduler(max_batch=8, batch_window_s=0.5)
+    _ready(s, "a1", "a", 0.0)
+    _ready(s, "b1", "b", 0.0)
+    assert s.next_batch(now=0.5) == ["a1", "b1"]
+    s.batch_finished(now=1.0)
+    _ready(s, "a2", "a", 1.0)  # b has landed and will not ask again
+    assert s.next_batch(now=1.4) == []
+    assert s.next_batch(now=1.5) == ["a2"]
+    s.batch_finished(now=2.0)
+    _ready(s, "a3", "a", 2.0)
+    assert s.next_batch(now=2.0) == ["a3"]  # the cohort is now {a}: no wait at all
