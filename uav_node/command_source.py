@@ -185,6 +185,11 @@ class SecureSource(_TokenizerMixin):
         return SourceResult(text, timings, len(ids), generated, truncated, list(last.upload_bytes),
                             list(last.result_bytes), last.request_id)
 
+    def missing_parties(self) -> set[str]:
+        """The parties this UAV's presence tracker does not see now: the node's failsafe timer holds, then
+        returns home, while a call waits on a party that is gone (uav_node.failsafe)."""
+        return self.client.missing_parties()
+
     def close(self) -> None:
         self.client.close()
 

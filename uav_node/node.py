@@ -53,7 +53,10 @@ from uav_node.captioner import AHEAD_RAY, HIT_MATCH_M, ObservationError, Telemet
 from uav_node.command_source import ExpertSource, LinkMonitor, PlaintextSource, SecureSource, SourceError
 from uav_node.config import NodeConfig, _address
 from uav_node.executor import Executor
+from uav_node.failsafe import DEFAULT_TICK_FRACTION, FailsafeTimer
+from uav_node.failsafe import Action as FailsafeAction
 from uav_node.guard import (
+    RETURN_RESERVE_PCT,
     GuardContext,
     MissionLimits,
     ObstacleEstimate,
@@ -120,6 +123,16 @@ class UavNode:
         self.link = LinkMonitor()
         self.formation_in_force = None  # the layout of the last approved SetFormation
         self.cycle = 0
+        # The failsafe timer (uav_node.failsafe) acts from its own thread while the cycle waits for a command;
+        # _act_lock keeps its actions and the cycle's (judge, fly, fail over) from interleaving.
+        self._act_lock = threading.RLock()
+        self._write_lock = threading.Lock()
+        self._call_started: float | None = None
+        lost_cycles = config.lost_link_cycles
+        self.failsafe = FailsafeTimer(
+            return_after_s=float("inf") if lost_cycles is None else lost_cycles * config.period_s,
+            reserve_pct=RETURN_RESERVE_PCT)
+        self._watchdog: threading.Thread | None = None
         self.source_failures = 0  # consecutive cycles without a command from the source
 
     # -- setup
@@ -140,8 +153,9 @@ class UavNode:
         self._records = open(d / f"uav-{self.uav_id}.jsonl", "a", encoding="utf-8")  # noqa: SIM115
 
     def write(self, record: dict) -> None:
-        self._records.write(json.dumps(record, default=str) + "\n")
-        self._records.flush()
+        with self._write_lock:  # the cycle and the failsafe timer both write
+            self._records.write(json.dumps(record, default=str) + "\n")
+            self._records.flush()
 
     def clock(self, tel=None) -> float:
         """Mission clock: the vehicle's boot time (LOCAL_POSITION_NED time_boot_ms) or the wall clock."""
@@ -222,6 +236,8 @@ class UavNode:
         peers = (lambda: self.swarm.peer_states()) if self.swarm is not None else None
         self.executor = Executor(self.client, self.clock, self.snapshot, peers=peers, index=self.uav_id)
         self.executor.start_thread()
+        self._watchdog = threading.Thread(target=self._watchdog_loop, name="failsafe-timer", daemon=True)
+        self._watchdog.start()
 
     # -- one cycle
     def _guard_context(self, v, peers, obs):
@@ -259,12 +275,74 @@ class UavNode:
                 box["error"] = exc
 
         t = threading.Thread(target=work, name="command-source", daemon=True)
-        t.start()
-        while t.is_alive():
-            t.join(0.05)
-            if self.stop_event.is_set():
-                return None, RuntimeError("stopped while waiting for the command source")
+        self._call_started = time.monotonic()
+        try:
+            t.start()
+            while t.is_alive():
+                t.join(0.05)
+                if self.stop_event.is_set():
+                    return None, RuntimeError("stopped while waiting for the command source")
+        finally:
+            self._call_started = None
         return box.get("result"), box.get("error")
+
+    # -- the failsafe timer (uav_node.failsafe): acts while the cycle waits for a command
+    def _watchdog_loop(self) -> None:
+        tick = self.config.period_s * DEFAULT_TICK_FRACTION
+        while not self.stop_event.wait(tick):
+            try:
+                self.failsafe_tick()
+            except Exception:  # noqa: BLE001 (logged; the timer keeps running, the cycle is unaffected)
+                log.exception("uav-%d: failsafe timer tick failed", self.uav_id)
+
+    def _failsafe_act(self, action: FailsafeAction, v, peers, obs, missing: set[str], rec: dict) -> None:
+        """Carry out a failsafe timer's action (recorded in `rec`): hold, or home through the guard."""
+        rec.update(trigger=action.value, missing_parties=sorted(missing))
+        if action is FailsafeAction.HOLD:
+            rec.update(failsafe="mpc_lost_hold", mavlink=self.executor.hold(v.airborne, self.cycle))
+            return
+        if obs is None:
+            try:
+                obs = self._observation(v, peers)
+            except (ObservationError, ValidationError, ValueError) as exc:
+                rec.update(failsafe=f"{action.value}_hold", error=str(exc)[:500],
+                           mavlink=self.executor.hold(v.airborne, self.cycle))
+                return
+        if action is FailsafeAction.LOW_BATTERY_RETURN:
+            self._failsafe_return(v, peers, obs, rec, "low_battery")
+        else:
+            self._lost_link_return(v, peers, obs, rec)
+
+    def _missing_parties(self) -> set[str]:
+        """The MPC parties the source's presence tracker does not see (none for a local source)."""
+        missing = getattr(self.source, "missing_parties", None)
+        return set(missing()) if callable(missing) else set()
+
+    def failsafe_tick(self, now: float | None = None) -> dict | None:
+        """One tick of the failsafe timer: its action (if any) executed and recorded ("type": "failsafe")."""
+        now = time.monotonic() if now is None else now
+        with self._act_lock:
+            v = self.snapshot()
+            if v is None:
+                return None
+            missing = self._missing_parties()
+            started = self._call_started
+            action = self.failsafe.decide(now, in_call=started is not None, airborne=v.airborne,
+                                          going_home=self.mission.going_home or self.mission.ended,
+                                          battery_pct=v.battery_pct, service_lost=bool(missing))
+            if action is FailsafeAction.NONE:
+                return None
+            rec: dict[str, Any] = {"type": "failsafe", "uav": self.uav_id, "cycle": self.cycle,
+                                   "t_wall": _r(time.time()), "in_call_s": _r(now - started, 2) if started else None,
+                                   "battery_pct": v.battery_pct, "position": [_r(x, 2) for x in v.position]}
+            peers = self.swarm.peer_states() if self.swarm is not None else {}
+            self._failsafe_act(action, v, peers, None, missing, rec)
+            log.warning("uav-%d: failsafe %s during a source call (%s)", self.uav_id, rec["failsafe"],
+                        f"parties missing: {', '.join(sorted(missing))}" if missing else
+                        f"battery {v.battery_pct:g}%")
+            if self._records is not None:
+                self.write(rec)
+            return rec
 
     def run_cycle(self) -> dict:
         """One cycle (see the module docstring), as its record: the mission updated, the situation captioned, the
@@ -285,13 +363,14 @@ class UavNode:
             return _with_timings(rec, timings)
         obs, caption, state = seen
         result, error = self._call_source(caption, state)
-        if error is not None or result is None:
-            if self.stop_event.is_set() and result is None:
-                rec["decision"] = "stopped"
-                return _with_timings(rec, timings)
-            self._source_failed(error, v, peers, obs, rec, timings)
-        else:
-            self._command_received(result, v, peers, rec, timings)
+        with self._act_lock:
+            if error is not None or result is None:
+                if self.stop_event.is_set() and result is None:
+                    rec["decision"] = "stopped"
+                    return _with_timings(rec, timings)
+                self._source_failed(error, v, peers, obs, rec, timings)
+            else:
+                self._command_received(result, v, peers, rec, timings)
         return _with_timings(rec, timings, t_cycle)
 
     def _update_mission(self, rec: dict) -> tuple[Any, dict]:
@@ -340,8 +419,9 @@ class UavNode:
         return obs, caption, state
 
     def _source_failed(self, error: BaseException | None, v, peers, obs, rec: dict, timings: dict) -> None:
-        """No command from the source this cycle: after `lost_link_cycles` such cycles in a row an airborne UAV
-        returns home (the lost-link failsafe); until then the last approved plan (if any) carries on."""
+        """No command from the source this cycle: with a party missing, the failsafe timer's hold, then return home
+        (uav_node.failsafe); otherwise after `lost_link_cycles` such cycles in a row an airborne UAV returns home
+        (the lost-link failsafe), and until then the last approved plan (if any) carries on."""
         self.link.record(False)
         self.source_failures += 1
         rec.update(decision="source_error", error=str(error)[:500] if error else "no result",
@@ -350,9 +430,17 @@ class UavNode:
             log.warning("uav-%d cycle %d: command source failed: %r", self.uav_id, self.cycle, error)
         t = time.perf_counter()
         n = self.config.lost_link_cycles
-        if n is not None and self.source_failures >= n and v.airborne and not self.mission.going_home:
+        missing = self._missing_parties()
+        action = FailsafeAction.NONE
+        if missing:  # the MPC service is lost: hold, then home (the failsafe timer's rules, uav_node.failsafe)
+            action = self.failsafe.decide(time.monotonic(), in_call=True, airborne=v.airborne,
+                                          going_home=self.mission.going_home or self.mission.ended,
+                                          battery_pct=v.battery_pct, service_lost=True)
+        if action is not FailsafeAction.NONE:
+            self._failsafe_act(action, v, peers, obs, missing, rec)
+        elif n is not None and self.source_failures >= n and v.airborne and not self.mission.going_home:
             self._lost_link_return(v, peers, obs, rec)
-        else:  # no new command: the last approved plan (if any) carries on; it was judged when approved
+        else:  # no new command: the last approved plan (if any) carries on, or the failsafe's hold
             active = self.executor.active
             rec["kept"] = None if active is None or active.complete else active.text
         timings["mavlink_send"] = _ms_since(t)

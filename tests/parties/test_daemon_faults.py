@@ -575,3 +575,71 @@ def test_a_request_to_a_dead_party_fails_at_once_and_names_it(daemons, uav0):
     daemons.start((1,))
     uav0.wait_for_parties(30)
     assert_serves(uav0)
+
+
+def test_a_node_waiting_on_a_killed_party_holds_within_two_decision_periods(daemons, uav0, tmp_path):
+    """Issue 32: the node holds within two decision periods of a party's death, whether its failsafe timer sees the
+    liveliness token go while the cycle waits for a long secure call, or the call fails first."""
+    from tests.uav_node.test_node import ALT, _node_on_bench, short_scenario
+    from uav_node.command_source import SourceError
+    from uav_node.language import commands as c
+    from uav_node.world.scenario import parse_scenario
+
+    period_s = 0.5
+    node = _node_on_bench(tmp_path, parse_scenario(short_scenario()), "urban-2", (5.0, 38.0, 0.0),
+                          period_s=period_s, lost_link_cycles=20)
+    node.client.fly((5.0, 38.0, -ALT), 3000)
+    node.mission.command_completed(c.TakeOff(altitude_m=ALT))
+    node._setup_logging = lambda: None
+    node._records = open(tmp_path / "uav-0.jsonl", "a", encoding="utf-8")  # noqa: SIM115
+
+    class LongSecureCall:  # the real client and parties; a long program stands in for the model's pass
+        name = "secure"
+
+        def command(self, caption, state):
+            x = torch.randn(256, 8192, generator=torch.Generator().manual_seed(11), dtype=torch.float64)
+            try:
+                uav0.call("ops.argmax", {"x": x}, timeout_s=60)
+            except MpcRequestError as exc:
+                raise SourceError(str(exc)) from exc
+            raise AssertionError("the call should have failed: a party was killed")
+
+        def missing_parties(self):
+            return uav0.missing_parties()
+
+        def close(self):
+            pass
+
+    node.source = LongSecureCall()
+    node._watchdog = threading.Thread(target=node._watchdog_loop, daemon=True)
+    node._watchdog.start()
+    marks = daemons.marks()
+    box: dict = {}
+    cycle = threading.Thread(target=lambda: box.setdefault("rec", node.run_cycle()))
+    cycle.start()
+    try:
+        for i in range(3):
+            daemons.wait_log(i, r"event=request client=uav-0 request=\w+ program=ops\.argmax", 30, since=marks[i])
+        time.sleep(0.3)
+        assert node._call_started is not None
+        assert daemons.kill_party(2) == -9
+        killed_at = time.monotonic()
+        cycle.join(30)
+        assert not cycle.is_alive()
+        node.request_stop("test done")
+        records = [json.loads(line) for line in (tmp_path / "uav-0.jsonl").read_text().splitlines()]
+        # The timer holds during the call, or, when the survivors' abort ends the call first, the cycle's failure
+        # path holds under the same rules: one hold either way, naming the party.
+        holds = [r for r in [*records, box["rec"]] if r.get("failsafe") == "mpc_lost_hold"]
+        assert len(holds) == 1 and holds[0]["missing_parties"] == ["compute-server"], (records, box["rec"])
+        assert node.client.calls[-1] == "hold"
+        assert box["rec"]["decision"] == "source_error"
+        held_after_s = node.failsafe.lost_since - killed_at
+        assert held_after_s <= 2 * period_s, f"the hold came {held_after_s:.2f} s after the kill"
+        print(f"failsafe hold {held_after_s:.3f} s after the kill ({holds[0].get('type')} record)")
+    finally:
+        node.request_stop("test done")
+        node._records.close()
+        daemons.start((2,))
+        uav0.wait_for_parties(30)
+        assert_serves(uav0)

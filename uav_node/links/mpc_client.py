@@ -67,6 +67,10 @@ class MpcClient:
         if missing:
             raise MpcRequestError(f"parties not reachable within {timeout_s:.0f} s: {sorted(missing)}")
 
+    def missing_parties(self) -> set[str]:
+        """The party roles whose liveliness token this client does not see now."""
+        return set(PARTY_ROLES) - self.presence.alive()
+
     def close(self) -> None:
         self.presence.close()
 
