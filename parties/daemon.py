@@ -66,6 +66,10 @@ many times the daemon's own request limit before it reaches the daemon; one betw
 daemon, which refuses it before decoding with an error to its client."""
 
 
+MAX_EVENTS_BEFORE_SCHEDULING = 256
+"""The leader schedules once its queue of reports is empty, or after this many (a bound: it cannot be starved)."""
+
+
 class DaemonConfig(BaseModel):
     """A party daemon's settings (config file, JSON; command-line flags override)."""
 
@@ -324,6 +328,7 @@ class PartyDaemon:
 
     # -- main loop ----------------------------------------------------------------
     def serve(self) -> None:
+        unscheduled = 0  # events handled since the leader last scheduled
         while not self._stop.is_set():
             try:
                 kind, key, payload = self._events.get(timeout=TICK_S)
@@ -337,7 +342,12 @@ class PartyDaemon:
                 elif kind == "leader_lost":
                     self._drop_pending("the leader (party 0) left the network; ask again")
                 if self._scheduler is not None:
-                    self._schedule()
+                    # The leader reads every report queued meanwhile (a session blocks this thread) before it
+                    # picks the next batch, so the pick sees every client that is waiting (parties.schedule).
+                    unscheduled += 1
+                    if self._events.empty() or unscheduled >= MAX_EVENTS_BEFORE_SCHEDULING:
+                        unscheduled = 0
+                        self._schedule()
                 elif self._to_leader:
                     self._flush_to_leader()
                 failed = self._links.failed()

@@ -8,7 +8,9 @@ ready.  A request whose digests differ (the client sent the parties different
 public metadata) or that not every party received within the deadline is
 rejected.  Nothing secret reaches the scheduler.
 
-When a batch starts: at once if it is full, or once every client of the previous batch (its cohort, public:
+A batch takes at most one request per client while other clients wait (then fills up oldest first), so a
+client that queues many requests delays another's by at most one batch. When a batch starts: at once if it is
+full, or once every client of the previous batch (its cohort, public:
 the leader authenticates every client) has a ready request again, or once the oldest ready request has waited
 `batch_window_s`. So a swarm that asks every decision cycle shares one session without idle time: the batch
 starts when its last member's request is ready, not a fixed window later, and the window only bounds the wait
@@ -23,6 +25,11 @@ from dataclasses import dataclass, field
 
 from protocol.mpc.transport import NUM_PARTIES
 
+FAIR_GRACE_S = 0.05
+"""After a session, how long the leader waits for the other parties' reports of a request it holds from a client
+that has none ready: they ran the same session and report what arrived meanwhile as it ends, a few ms later
+(measured: 1-6 ms on one host). Without it the next batch starts on the reports already in, and a client whose
+request arrived during the session waits two batches behind a client that queued several."""
 DEFAULT_ARRIVAL_DEADLINE_S = 10.0
 """How long the leader waits for the last party to report a request before rejecting it."""
 
@@ -50,6 +57,8 @@ class Scheduler:
         self._last_finished = -float("inf")
         self._clients: dict[str, str] = {}  # request id -> its client, as the leader authenticated it
         self._cohort: frozenset[str] = frozenset()  # the clients of the last batch
+        self._served: dict[str, int] = {}  # client -> the number of the last batch that served it
+        self._batches = 0
 
     def note(self, party: int, request_id: str, digest: str, now: float | None = None,
              client: str | None = None) -> None:
@@ -123,16 +132,37 @@ class Scheduler:
         now = time.monotonic() if now is None else now
         since = max(next(iter(self._ready.values())), self._last_finished)
         waiting = {self._clients.get(r) for r in self._ready}
+        # A request the leader holds (its client known) from a client with nothing ready, not yet reported by
+        # the others: just after a session it is about to be ready, so let it join this pick.
+        held_elsewhere = any(r in self._clients and self._clients[r] not in waiting for r in self._pending)
+        if held_elsewhere and now - self._last_finished < FAIR_GRACE_S:
+            return []
         cohort_back = bool(self._cohort) and self._cohort <= waiting
         if len(self._ready) < self.max_batch and not cohort_back and now - since < self.batch_window_s:
             return []
-        batch = []
-        while self._ready and len(batch) < self.max_batch:
-            request_id, _ = self._ready.popitem(last=False)
+        batch = self._fair_pick()
+        for request_id in batch:
+            del self._ready[request_id]
             self._done.add(request_id)
-            batch.append(request_id)
         clients = {self._clients.pop(r, None) for r in batch} - {None}
         self._cohort = frozenset(clients)  # type: ignore[arg-type]
+        return batch
+
+    def _fair_pick(self) -> list[str]:
+        """Up to max_batch ready requests: first each waiting client's oldest, the client served longest ago
+        first (then by age), then the rest oldest first. So a client that queued many requests cannot hold back
+        another's, which waits for at most one batch, even with batches of one."""
+        first, rest, seen = [], [], set()
+        for request_id in self._ready:
+            client = self._clients.get(request_id, request_id)  # unknown client: its own
+            (rest if client in seen else first).append(request_id)
+            seen.add(client)
+        order = {r: k for k, r in enumerate(self._ready)}
+        first.sort(key=lambda r: (self._served.get(self._clients.get(r, r), -1), order[r]))
+        batch = (first + rest)[: self.max_batch]
+        self._batches += 1
+        for r in batch:
+            self._served[self._clients.get(r, r)] = self._batches
         return batch
 
     def take_rejections(self) -> list[tuple[str, str]]:

@@ -12,6 +12,7 @@ Two deployments of three real daemon processes (mutual TLS, access control):
 
 from __future__ import annotations
 
+import re
 import time
 
 import pytest
@@ -20,7 +21,15 @@ import torch
 from parties.daemon import REQUEST_LINK_SLACK, DaemonConfig
 from protocol.mpc.ring import decode, encode
 from protocol.net import messages
-from tests.harness.daemons import Daemons, RawClient, error_reasons, make_request, reconstruct, warm_client
+from tests.harness.daemons import (
+    Daemons,
+    RawClient,
+    error_reasons,
+    make_request,
+    reconstruct,
+    wait_until,
+    warm_client,
+)
 from tests.parties.conftest import TINY_VOCAB, tiny_shared_model
 from uav_node.links.mpc_client import MpcRequestError, generate
 
@@ -109,6 +118,52 @@ def test_a_client_over_its_in_flight_quota_is_refused_at_once(bench):
     # another client is not held by uav-1's quota
     client = bench.client("uav-0")
     assert torch.equal(client.call("ops.relu", {"x": _x()}, timeout_s=30)["y"], torch.relu(decode(encode(_x()))))
+
+
+@pytest.fixture(scope="module")
+def one_at_a_time(tmp_path_factory):
+    """Ops served to UAVs, one request per batch: the order in which the leader serves clients is visible."""
+    root = tmp_path_factory.mktemp("fair")
+    (root / "daemon.json").write_text('{"max_batch": 1}')
+    with Daemons(root, uavs=2, serve_ops_to_uavs=True, extra_args=("--config", str(root / "daemon.json"))) as d:
+        d.start()
+        warm_client(d)
+        yield d
+
+
+def test_a_second_client_is_served_while_a_first_floods(one_at_a_time):
+    """uav-0 fills its quota of requests in flight; uav-1's single request, sent last, is served next, not after
+    all of uav-0's (the leader takes the client served longest ago first: parties.schedule)."""
+    import threading
+
+    d = one_at_a_time
+    quota = DaemonConfig.model_fields["max_pending_per_client"].default
+    flood, other = d.client("uav-0"), d.client("uav-1")
+    x = torch.linspace(-3, 0, DaemonConfig.model_fields["max_ops_input_elements"].default, dtype=torch.float64)
+    done: list[tuple[str, float]] = []
+    lock = threading.Lock()
+
+    def call(client, name: str) -> None:
+        client.call("ops.exp", {"x": x}, timeout_s=120)
+        with lock:
+            done.append((name, time.monotonic()))
+
+    marks = d.marks()
+    threads = [threading.Thread(target=call, args=(flood, f"flood-{k}")) for k in range(quota)]
+    for t in threads:
+        t.start()
+    def flood_arrived() -> bool:  # every flood request has reached every party before uav-1 asks
+        return all(len(re.findall(r"event=request client=uav-0 \S+ program=ops\.exp", d.log(i, marks[i]))) >= quota
+                   for i in range(3))
+
+    assert wait_until(flood_arrived, 30, 0.005)
+    late = threading.Thread(target=call, args=(other, "other"))
+    late.start()
+    for t in [*threads, late]:
+        t.join(120)
+    order = [name for name, _ in sorted(done, key=lambda e: e[1])]
+    assert len(order) == quota + 1
+    assert order.index("other") <= 2, f"uav-1 waited behind uav-0's flood: {order}"
 
 
 # -- 2. bounded messages -------------------------------------------------------------------------------------------

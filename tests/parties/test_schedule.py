@@ -170,3 +170,43 @@ def test_a_cohort_member_that_stops_asking_delays_the_rest_by_at_most_the_window
     s.batch_finished(now=2.0)
     _ready(s, "a3", "a", 2.0)
     assert s.next_batch(now=2.0) == ["a3"]  # the cohort is now {a}: no wait at all
+
+
+def test_a_client_with_many_queued_requests_does_not_hold_back_another():
+    s = Scheduler(max_batch=3)
+    for k in range(9):
+        _ready(s, f"flood-{k}", "uav-0", float(k))
+    _ready(s, "other", "uav-1", 10.0)
+    first = s.next_batch(now=10.0)
+    assert "other" in first and len(first) == 3  # one of the flood's, the other client's, then the flood's oldest
+    assert first == ["flood-0", "other", "flood-1"]
+    assert s.next_batch(now=10.0) == ["flood-2", "flood-3", "flood-4"]  # alone, a client fills batches in order
+
+
+def test_with_batches_of_one_the_clients_take_turns():
+    s = Scheduler(max_batch=1)
+    for k in range(3):
+        _ready(s, f"flood-{k}", "uav-0", float(k))
+    _ready(s, "other", "uav-1", 5.0)
+    order = [s.next_batch(now=5.0) for _ in range(4)]
+    assert order == [["flood-0"], ["other"], ["flood-1"], ["flood-2"]]
+
+
+def test_just_after_a_session_the_leader_waits_briefly_for_a_request_it_holds_from_another_client():
+    from parties.schedule import FAIR_GRACE_S
+
+    s = Scheduler(max_batch=1)
+    _ready(s, "flood-0", "uav-0", 0.0)
+    assert s.next_batch(now=0.0) == ["flood-0"]  # a session of uav-0's runs from 0 to 2 s
+    _ready(s, "flood-1", "uav-0", 0.0)
+    s.note(0, "other", "x", now=1.0, client="uav-1")  # the leader's part; parties 1 and 2 report it later
+    s.batch_finished(now=2.0)
+    assert s.next_batch(now=2.0 + FAIR_GRACE_S / 2) == []  # its reports are on their way
+    s.note(1, "other", "x", now=2.01)
+    s.note(2, "other", "x", now=2.01)
+    assert s.next_batch(now=2.01) == ["other"]
+    assert s.next_batch(now=2.02) == ["flood-1"]
+    s.note(0, "late", "x", now=2.03, client="uav-1")  # never completed by the others: not waited for past the grace
+    s.batch_finished(now=3.0)
+    _ready(s, "flood-2", "uav-0", 3.0)
+    assert s.next_batch(now=3.0 + 1.01 * FAIR_GRACE_S) == ["flood-2"]
