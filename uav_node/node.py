@@ -188,16 +188,16 @@ class UavNode:
         import zenoh
 
         from protocol.net import zenoh_config as zc
-        from uav_node.links.mpc_client import MpcClient
+        from uav_node.links.mpc_client import MpcClient, uav_session_settings
 
         p = cfg.parties
         role = f"uav-{self.uav_id}"
         if p.insecure:
-            settings = zc.NodeSettings(listen=(), connect=tuple(p.addresses), insecure=True, name=role)
+            settings = uav_session_settings(p.addresses, insecure=True, name=role)
         else:
             kd = Path(cfg.key_dir)
             tls = zc.TlsFiles.single(kd / "ca.pem", kd / role / "cert.pem", kd / role / "key.pem")
-            settings = zc.NodeSettings(listen=(), connect=tuple(p.addresses), tls=tls, name=role)
+            settings = uav_session_settings(p.addresses, tls=tls, name=role)
         self._session = zenoh.open(zc.build_config(settings))
         client = MpcClient(self._session, p.deployment, role)
         client.wait_for_parties(p.wait_s)

@@ -37,6 +37,23 @@ parties' error, which names the cause, usually arrives first (they see the link 
 POLL_S = 0.25
 
 
+UAV_MAX_MESSAGE_BYTES = 1 << 20
+"""The largest message a UAV's party links take (zenoh's max_message_size: larger ones are dropped on receipt,
+before they are reassembled). What a UAV receives is small: a model program's result is its tokens, (1, T) int64
+in two components (T <= 128 positions: under 4 KB with headers), an error report is at most a few hundred
+characters, and the parties' liveliness tokens are tiny; 1 MiB is 250 times the largest, so a rogue or broken
+party cannot make a UAV reassemble up to the engine's 1 GiB frame bound (the default for party links)."""
+
+
+def uav_session_settings(addresses, *, name: str, tls=None, insecure: bool = False):
+    """zenoh settings of a UAV's session to the three parties: a listener-less peer with a direct link to each
+    party, its received messages bounded by UAV_MAX_MESSAGE_BYTES."""
+    from protocol.net import zenoh_config as zc
+
+    return zc.client_settings(tuple(addresses), tls=tls, insecure=insecure, name=name,
+                              tuning=zc.LinkTuning(max_message_size=UAV_MAX_MESSAGE_BYTES))
+
+
 @dataclass
 class CallStats:
     """What one call cost the client: bytes uploaded to and received from each party, and wall time.
