@@ -15,7 +15,12 @@ import torch
 from command_model.tokenizer import COMMAND_TOKEN, EOS_TOKEN, load_tokenizer
 from parties import mpc_aware
 
-MAX_COMMAND_TOKENS = 48  # the longest canonical command is ~40 tokens with one token per digit
+MAX_COMMAND_TOKENS = 39
+"""Decode steps of a GPT-2 command model: the longest canonical command of the language in the shipped tokenizer
+plus its end token. Digits are one token each, so the longest command has every number at its most characters
+within its bounds: 'Move to position (-499.9, -499.9, -100.5) at 19.9 m/s, maintain formation spacing' is 38
+tokens. Every request runs all of them (no end-token stop, which would tell the parties the command's length), so
+any command of the language fits and no step is wasted; tests/command_model/test_command_length.py checks it."""
 
 
 def load_model(directory: Path, functions: str = "mpc"):

@@ -23,7 +23,7 @@ breakdown in milliseconds.
 Timings (`SourceResult.timings_ms`): ``tokenize``; ``share_wait`` (secure: the whole
 `MpcClient.call`, i.e. sharing the one-hot at the source, sending each party its part, the
 parties' computation and the three result messages; the output reconstruction, three additions
-on at most 48 int64 ids, happens inside the call too); ``generate`` (plaintext: the local
+on at most 39 int64 ids, happens inside the call too); ``generate`` (plaintext: the local
 forward passes); ``reconstruct_detokenize`` (truncation at end-of-text and detokenization);
 ``decide`` (expert).
 
@@ -42,7 +42,7 @@ from typing import Any, Protocol, runtime_checkable
 
 from uav_node.language.mission_state import MissionState
 
-MAX_COMMAND_TOKENS = 48  # command_model.generate.MAX_COMMAND_TOKENS (not imported: no torch for the expert)
+MAX_COMMAND_TOKENS = 39  # command_model.generate.MAX_COMMAND_TOKENS (not imported: no torch for the expert)
 COMMAND_TOKEN = "<|command|>"  # command_model.tokenizer.COMMAND_TOKEN
 EOS_TOKEN = "<|endoftext|>"  # command_model.tokenizer.EOS_TOKEN
 LEAN_MODEL_TYPE = "privswarm-lean"  # parties.lean_model.MODEL_TYPE (config.json of a lean command model)
