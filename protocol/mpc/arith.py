@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import torch
 
+from protocol.mpc import native
 from protocol.mpc.errors import ShareError
 from protocol.mpc.party import Party
 from protocol.mpc.ring import FRAC_BITS, RING_DTYPE, TRUNC_SAFE_BITS, encode
@@ -353,7 +354,10 @@ class RightLimbCache:
         return (w.a.data_ptr(), w.b.data_ptr(), tuple(w.shape), w.a.stride(), w.b.stride())
 
     def attach(self, name: str, w: AShare) -> AShare:
-        """w, with its limbs attached if they are (or can be) cached; a 2-D share only."""
+        """w, with its limbs attached if they are (or can be) cached; a 2-D share only. With the native ring
+        kernel a matrix is multiplied in one pass (protocol.mpc.native): no limbs are made or kept."""
+        if native.library() is not None:
+            return w
         ident = self._identity(w)
         entry = self._entries.get(name)
         if entry is not None and entry[0] == ident:

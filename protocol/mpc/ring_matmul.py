@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import torch
 
+from protocol.mpc import native
 from protocol.mpc.ring import RING_DTYPE
 
 LIMB_BITS = (22, 21, 21)
@@ -86,10 +87,16 @@ def right_limbs(b: torch.Tensor) -> RightLimbs:
 def ring_matmul(a: torch.Tensor, b: torch.Tensor, prepared: RightLimbs | None = None) -> torch.Tensor:
     """a @ b mod 2^64 (int64, torch.matmul broadcasting), exactly; `prepared`: right_limbs(b), made beforehand.
 
+    A matrix right operand goes to the native kernel when it is built (protocol.mpc.native); otherwise, and for
+    batched right operands (attention's q k^T and weights @ v):
     With enough rows, as float64 BLAS products of the operands' limbs: per inner slice of at most
     LIMB_INNER_MAX elements, [A1 A0 A2 2A1] against [B2; B0; B1] in three calls whose integer sums are all
     below 2^53, summed with their shifts in int64.
     """
+    if b.dim() == 2 and a.dim() >= 1 and a.dtype == RING_DTYPE and b.dtype == RING_DTYPE:
+        out = native.ring_gemm(a, b)  # one exact pass in C, 7-12x torch's int64 kernel (protocol.mpc.native)
+        if out is not None:
+            return out
     k = a.shape[-1]
     rows = a.numel() // max(k, 1)
     if prepared is not None and a.dim() >= 2 and rows >= PREPARED_MIN_ROWS:

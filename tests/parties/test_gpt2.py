@@ -246,10 +246,14 @@ def test_kv_cache_matches_full_recompute():
     assert torch.equal(cached, torch.stack(hf_toks))
 
 
-def test_weight_limbs_are_made_once_per_model_and_give_hf_tokens():
+def test_weight_limbs_are_made_once_per_model_and_give_hf_tokens(monkeypatch):
     """With the daemon's model-wide limb cache, every matrix used as a right operand (and the transposed head)
-    brings its limbs into a second session's SecureGPT2 without making them again, and the tokens are HF's."""
+    brings its limbs into a second session's SecureGPT2 without making them again, and the tokens are HF's
+    (the kernels used where the native one is not built: protocol.mpc.native)."""
     from parties.gpt2 import HEAD_T, RIGHT_OPERANDS
+    from protocol.mpc import native
+
+    monkeypatch.setattr(native, "library", lambda: None)
 
     model = hf_model(*SMALL, seed=3, initializer_range=WIDE_INIT)
     vocab, steps, total = SMALL[3], 4, 9

@@ -1,15 +1,23 @@
-"""protocol.mpc.ring_matmul: exact int64 products mod 2^64 through float64 limbs, and the weights' limb cache."""
+"""protocol.mpc.ring_matmul: exact int64 products mod 2^64 through float64 limbs, and the weights' limb cache.
+
+These are the kernels used where the native one is not built (protocol.mpc.native, tested in test_native.py), so
+every test here runs with it switched off."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 
-from protocol.mpc import arith
+from protocol.mpc import arith, native
 from protocol.mpc import ring_matmul as rm
 from protocol.mpc.party import Party, new_session_id
 from protocol.mpc.shares import AShare
 from tests.protocol.conftest import random_int64
+
+
+@pytest.fixture(autouse=True)
+def torch_kernels(monkeypatch):
+    monkeypatch.setattr(native, "library", lambda: None)
 
 
 @pytest.fixture

@@ -1,0 +1,94 @@
+"""Native kernels for the ring, built with the system's C compiler on first use and loaded with ctypes.
+
+Why native: torch has no fast int64 matmul (protocol.mpc.ring_matmul), and a secure model's matmuls are ring
+products. C's unsigned 64-bit arithmetic wraps mod 2^64, so `protocol/mpc/native/ring_gemm.c` computes the ring
+product exactly in one pass. It is built once per machine and source version with `cc -O3 -march=native` into the
+user's cache (`$PRIVSWARM_NATIVE_DIR`, else `$XDG_CACHE_HOME/privswarm/native`, else `~/.cache/privswarm/native`),
+named by the source's hash, and atomically renamed into place, so the three party processes of one host may
+build it at the same time. Without a compiler (a slim container) or with `PRIVSWARM_NATIVE=0`, `ring_gemm` is None
+and the callers keep torch's kernels: the results are the same, only slower.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import logging
+import os
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import torch
+
+log = logging.getLogger("privswarm.native")
+
+SOURCE = Path(__file__).with_name("native") / "ring_gemm.c"
+CFLAGS = ("-O3", "-march=native", "-shared", "-fPIC", "-std=c99")
+_lib: ctypes.CDLL | None = None
+_tried = False
+
+
+def _cache_dir() -> Path:
+    explicit = os.environ.get("PRIVSWARM_NATIVE_DIR")
+    if explicit:
+        return Path(explicit)
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "privswarm" / "native"
+
+
+def _build() -> Path | None:
+    compiler = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
+    if compiler is None:
+        return None
+    source = SOURCE.read_bytes()
+    tag = hashlib.sha256(source + " ".join(CFLAGS).encode()).hexdigest()[:16]
+    out_dir = _cache_dir()
+    target = out_dir / f"ring_gemm-{tag}.so"
+    if target.is_file():
+        return target
+    out_dir.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".ring_gemm-", suffix=".so", dir=out_dir)
+    os.close(fd)
+    try:
+        subprocess.run([compiler, *CFLAGS, "-o", tmp, str(SOURCE)], check=True, capture_output=True, timeout=120)
+        os.replace(tmp, target)
+    except (OSError, subprocess.SubprocessError) as exc:
+        log.warning("native ring kernels not built (%s); using torch's", type(exc).__name__)
+        Path(tmp).unlink(missing_ok=True)
+        return None
+    return target
+
+
+def library() -> ctypes.CDLL | None:
+    """The loaded kernels, built on first call; None if disabled or not buildable here."""
+    global _lib, _tried
+    if _tried:
+        return _lib
+    _tried = True
+    if os.environ.get("PRIVSWARM_NATIVE", "1") == "0":
+        return None
+    path = _build()
+    if path is None:
+        return None
+    lib = ctypes.CDLL(str(path))
+    lib.ring_gemm.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
+                              ctypes.c_int64, ctypes.c_int64, ctypes.c_int64]
+    lib.ring_gemm.restype = None
+    _lib = lib
+    return lib
+
+
+def ring_gemm(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor | None:
+    """a (..., K) @ b (K, N) mod 2^64 as int64, or None without the native kernel (the caller falls back)."""
+    lib = library()
+    if lib is None:
+        return None
+    k, n = b.shape
+    rows = a.numel() // k if k else int(torch.Size(a.shape[:-1]).numel())
+    a2 = a.reshape(rows, k).contiguous()
+    b2 = b.contiguous()
+    out = torch.empty((a2.shape[0], n), dtype=torch.int64)
+    lib.ring_gemm(a2.data_ptr(), b2.data_ptr(), out.data_ptr(), a2.shape[0], k, n)
+    return out.reshape(*a.shape[:-1], n)
