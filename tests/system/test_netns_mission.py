@@ -12,7 +12,7 @@ The checks read what the processes wrote (scenarios.testbed.netns_mission): each
 trace.  Each UAV's first flown command must equal what the MPC-aware plaintext model answers to the same
 caption (uav_node.command_source.PlaintextSource, what the parties compute), its request must have been served
 by all three parties, and the simulated vehicle must then have moved toward the plan.  One secure batch of the
-shipped model takes about a minute on loopback here (every request runs all 48 decode steps, ~30k rounds);
+shipped model takes well under a minute on loopback here (every request runs all 39 decode steps, ~24k rounds);
 the whole module a few minutes.
 """
 
@@ -26,7 +26,7 @@ from tests.harness.netns import require_netns, running_topology
 UAVS = 2
 MISSION_TIMEOUT_S = 420.0
 """From the nodes' start to both UAVs' first flown secure command: node start-up, one or two secure batches
-(about a minute each on an idle machine: 48 fixed decode steps, more while other work shares the 2 cores) and
+(under a minute each on an idle machine: 39 fixed decode steps, more while other work shares the 2 cores) and
 the climb."""
 
 
