@@ -613,6 +613,9 @@ class UavNode:
 
     def shutdown(self, code: int) -> None:
         shutdown_results: list[str] = []
+        self.stop_event.set()  # the failsafe timer ends before the records it writes to are closed
+        if self._watchdog is not None:
+            self._watchdog.join(timeout=2.0)
         if self.executor is not None:
             self.executor.close()
         if self.client is not None:
