@@ -13,6 +13,7 @@ every round of the protocol is shared by the whole batch.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from dataclasses import dataclass, field
@@ -269,7 +270,7 @@ class SecureGPT2:
             process_cpu = time.process_time()
             if profile is not None:
                 profile.start()
-            with self.party.label("decode"):
+            with self.party.label("decode"), _stopping(profile):
                 logits = self.lm_head(hidden, mean)
                 with self.party.label("argmax"):
                     onehot = compare.argmax(logits, dim=-1)  # (B, 1, V), frac 0
@@ -286,8 +287,6 @@ class SecureGPT2:
                     pos = torch.tensor([[min(n + step, last)] for n in lengths], dtype=torch.long)
                     keep = torch.cat([keep, torch.ones(bsz, 1, dtype=torch.bool)], dim=1)
                     hidden, mean = self.blocks_with_mean(self.embed(onehot, pos), keep[:, None, None, :], cache)
-            if profile is not None:
-                profile.stop()
             self.timings.append(("decode", time.perf_counter() - started))
             self.step_rounds.append(("decode", self.party.meter.total.rounds - rounds))
             self.step_cpu.append(("decode", time.thread_time() - cpu))
@@ -295,6 +294,16 @@ class SecureGPT2:
             if stop:
                 break
         return cat(ids, dim=1)
+
+
+@contextlib.contextmanager
+def _stopping(profile):
+    """Stop a benchmark's round profile when the step ends, also on an error (its torch mode must not stay pushed)."""
+    try:
+        yield
+    finally:
+        if profile is not None:
+            profile.stop()
 
 
 def attach_limbs(weights: dict[str, Weight], cache: RightLimbCache | None, suffixes: tuple[str, ...]

@@ -162,7 +162,8 @@ class Scheduler:
         batch = (first + rest)[: self.max_batch]
         self._batches += 1
         for r in batch:
-            self._served[self._clients.get(r, r)] = self._batches
+            if r in self._clients:  # the leader always knows; an unknown client is not kept (unbounded keys)
+                self._served[self._clients[r]] = self._batches
         return batch
 
     def take_rejections(self) -> list[tuple[str, str]]:

@@ -46,6 +46,10 @@ MAX_COMMAND_TOKENS = 39  # command_model.generate.MAX_COMMAND_TOKENS (not import
 COMMAND_TOKEN = "<|command|>"  # command_model.tokenizer.COMMAND_TOKEN
 EOS_TOKEN = "<|endoftext|>"  # command_model.tokenizer.EOS_TOKEN
 LEAN_MODEL_TYPE = "privswarm-lean"  # parties.lean_model.MODEL_TYPE (config.json of a lean command model)
+NO_END_MARK = " <no end token>"
+"""Appended to a GPT-2's output that did not end within its steps: every command of the language ends within them
+(command_model.generate.MAX_COMMAND_TOKENS), so such an output is a cut-off text, which must not parse as a shorter
+command; with the mark the node's parser refuses it and the log names why."""
 LINK_WINDOW = 10  # link quality = share of the last LINK_WINDOW source calls that returned
 
 
@@ -180,6 +184,8 @@ class SecureSource(_TokenizerMixin):
         else:  # the command's own length (with its end token), which only this UAV learns
             body = out[: out.index(self.eos_id)] if self.eos_id in out else out
             text, generated = self.tokenizer.decode(body, skip_special_tokens=False), len(body) + (body != out)
+            if self.eos_id not in out:
+                text += NO_END_MARK
         timings["reconstruct_detokenize"] = _ms(t2)
         last = self.client.last
         return SourceResult(text, timings, len(ids), generated, truncated, list(last.upload_bytes),
@@ -228,7 +234,10 @@ class PlaintextSource(_TokenizerMixin):
         text = self.tokenizer.decode(out, skip_special_tokens=False)
         timings["reconstruct_detokenize"] = _ms(t2)
         # greedy() drops the end-of-text token; count it when the command stopped before the step limit
-        generated = len(out) + (1 if len(out) < self._max_new(len(ids)) else 0)
+        ended = len(out) < self._max_new(len(ids))
+        generated = len(out) + (1 if ended else 0)
+        if not ended:
+            text += NO_END_MARK
         return SourceResult(text, timings, len(ids), generated, truncated)
 
     def close(self) -> None:

@@ -44,17 +44,22 @@ class FailsafeTimer:
     lost_since: float | None = None
     held: bool = False
     returned: bool = False
+    low_battery_acted: bool = False
 
     def decide(self, now: float, *, in_call: bool, airborne: bool, going_home: bool, battery_pct: float,
                service_lost: bool) -> Action:
-        """The action for this tick (each action at most once per loss; nothing on the ground or going home)."""
+        """The action for this tick (each action at most once per loss or per call below the reserve; nothing on
+        the ground or going home)."""
         if not service_lost:
             self.lost_since, self.held, self.returned = None, False, False
         elif self.lost_since is None:
             self.lost_since = now
+        if not in_call or battery_pct >= self.reserve_pct:
+            self.low_battery_acted = False  # once per call below the reserve (a refused return is not retried)
         if not in_call or not airborne or going_home:
             return Action.NONE
-        if battery_pct < self.reserve_pct:
+        if battery_pct < self.reserve_pct and not self.low_battery_acted:
+            self.low_battery_acted = True
             return Action.LOW_BATTERY_RETURN
         if self.lost_since is None:
             return Action.NONE

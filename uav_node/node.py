@@ -128,6 +128,7 @@ class UavNode:
         self._act_lock = threading.RLock()
         self._write_lock = threading.Lock()
         self._call_started: float | None = None
+        self._sent_home_in_call = False  # the failsafe timer sent the UAV home during the current call
         lost_cycles = config.lost_link_cycles
         self.failsafe = FailsafeTimer(
             return_after_s=float("inf") if lost_cycles is None else lost_cycles * config.period_s,
@@ -275,6 +276,7 @@ class UavNode:
                 box["error"] = exc
 
         t = threading.Thread(target=work, name="command-source", daemon=True)
+        self._sent_home_in_call = False
         self._call_started = time.monotonic()
         try:
             t.start()
@@ -297,7 +299,7 @@ class UavNode:
 
     def _failsafe_act(self, action: FailsafeAction, v, peers, obs, missing: set[str], rec: dict) -> None:
         """Carry out a failsafe timer's action (recorded in `rec`): hold, or home through the guard."""
-        rec.update(trigger=action.value, missing_parties=sorted(missing))
+        rec.update(trigger=action.value, missing_parties=sorted(missing), t_action=_r(time.time(), 3))
         if action is FailsafeAction.HOLD:
             rec.update(failsafe="mpc_lost_hold", mavlink=self.executor.hold(v.airborne, self.cycle))
             return
@@ -337,6 +339,8 @@ class UavNode:
                                    "battery_pct": v.battery_pct, "position": [_r(x, 2) for x in v.position]}
             peers = self.swarm.peer_states() if self.swarm is not None else {}
             self._failsafe_act(action, v, peers, None, missing, rec)
+            if action is not FailsafeAction.HOLD and started is not None:
+                self._sent_home_in_call = True
             log.warning("uav-%d: failsafe %s during a source call (%s)", self.uav_id, rec["failsafe"],
                         f"parties missing: {', '.join(sorted(missing))}" if missing else
                         f"battery {v.battery_pct:g}%")
@@ -364,6 +368,14 @@ class UavNode:
         obs, caption, state = seen
         result, error = self._call_source(caption, state)
         with self._act_lock:
+            if result is not None and self._sent_home_in_call and not _goes_home(result.text):
+                # Captioned before the failsafe sent the UAV home: flying it would undo the return (a stale
+                # "Hold" would stop the RTL below the reserve; a stale move would leave the way home).
+                self.link.record(True)
+                rec.update(decision="superseded_by_failsafe", command=result.text, request_id=result.request_id,
+                           kept=cmds.render(cmds.ReturnToHome()))
+                timings.update(result.timings_ms)
+                return _with_timings(rec, timings, t_cycle)
             if error is not None or result is None:
                 if self.stop_event.is_set() and result is None:
                     rec["decision"] = "stopped"
@@ -432,14 +444,22 @@ class UavNode:
         n = self.config.lost_link_cycles
         missing = self._missing_parties()
         action = FailsafeAction.NONE
+        lost_link = n is not None and self.source_failures >= n
+        if missing or lost_link:  # decide and act from where the vehicle is now, not at the caption (a call
+            # can take tens of seconds): as _judge_and_fly does
+            v, peers, fresh, _ = self._fresh_state(v, peers, {})
+            obs = fresh  # None: _failsafe_act builds it or holds
         if missing:  # the MPC service is lost: hold, then home (the failsafe timer's rules, uav_node.failsafe)
             action = self.failsafe.decide(time.monotonic(), in_call=True, airborne=v.airborne,
                                           going_home=self.mission.going_home or self.mission.ended,
                                           battery_pct=v.battery_pct, service_lost=True)
         if action is not FailsafeAction.NONE:
             self._failsafe_act(action, v, peers, obs, missing, rec)
-        elif n is not None and self.source_failures >= n and v.airborne and not self.mission.going_home:
-            self._lost_link_return(v, peers, obs, rec)
+        elif lost_link and v.airborne and not self.mission.going_home:
+            if obs is None:
+                rec.update(failsafe="lost_link_hold", mavlink=self.executor.hold(v.airborne, self.cycle))
+            else:
+                self._lost_link_return(v, peers, obs, rec)
         else:  # no new command: the last approved plan (if any) carries on, or the failsafe's hold
             active = self.executor.active
             rec["kept"] = None if active is None or active.complete else active.text
@@ -616,6 +636,10 @@ class UavNode:
         self.stop_event.set()  # the failsafe timer ends before the records it writes to are closed
         if self._watchdog is not None:
             self._watchdog.join(timeout=2.0)
+        with self._act_lock:  # a failsafe action still running finishes before the shutdown's own
+            self._shutdown_locked(shutdown_results, code)
+
+    def _shutdown_locked(self, shutdown_results: list[str], code: int) -> None:
         if self.executor is not None:
             self.executor.close()
         if self.client is not None:
@@ -653,6 +677,14 @@ class UavNode:
             self._records.close()
         log.info("uav-%d: stopped (%s)", self.uav_id, self.stop_reason)
         logging.getLogger("privswarm").removeHandler(getattr(self, "_log_handler", logging.NullHandler()))
+
+
+def _goes_home(text: str) -> bool:
+    """A command that agrees with a failsafe's return: return home, or land."""
+    try:
+        return isinstance(cmds.parse(text), (cmds.ReturnToHome, cmds.Land))
+    except cmds.CommandParseError:
+        return False
 
 
 def install_signal_handlers(node: UavNode) -> None:

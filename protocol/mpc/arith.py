@@ -353,11 +353,28 @@ class RightLimbCache:
     def _identity(w: AShare) -> tuple:
         return (w.a.data_ptr(), w.b.data_ptr(), tuple(w.shape), w.a.stride(), w.b.stride())
 
+    def _contiguous(self, name: str, w: AShare) -> AShare:
+        """With the native kernel: w itself, or for a strided view (the transposed LM head) its components made
+        contiguous once and kept by name, so a product does not copy the matrix every step."""
+        if w.a.is_contiguous() and w.b.is_contiguous():
+            return w
+        ident = self._identity(w)
+        entry = self._entries.get(name)
+        if entry is None or entry[0] != ident:
+            if entry is not None or self.nbytes + 2 * 8 * w.numel() > self.max_bytes:
+                return w
+            made = (w.a.contiguous(), w.b.contiguous())
+            self._entries[name] = (ident, (w.a, w.b), made)  # type: ignore[assignment]
+            self.nbytes += 2 * 8 * w.numel()
+            entry = self._entries[name]
+        a, b = entry[2]  # type: ignore[misc]
+        return AShare(w.party, a, b, w.frac)
+
     def attach(self, name: str, w: AShare) -> AShare:
         """w, with its limbs attached if they are (or can be) cached; a 2-D share only. With the native ring
         kernel a matrix is multiplied in one pass (protocol.mpc.native): no limbs are made or kept."""
         if native.library() is not None:
-            return w
+            return self._contiguous(name, w)
         ident = self._identity(w)
         entry = self._entries.get(name)
         if entry is not None and entry[0] == ident:

@@ -11,10 +11,12 @@ and the callers keep torch's kernels: the results are the same, only slower.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import hashlib
 import logging
 import os
+import platform
 import shutil
 import subprocess
 import tempfile
@@ -38,12 +40,29 @@ def _cache_dir() -> Path:
     return Path(base) / "privswarm" / "native"
 
 
+def _target(compiler: str) -> bytes:
+    """What a build is specific to beyond its source: the machine, the compiler and the CPU's features
+    (-march=native), so a cache shared between hosts never loads a build for another CPU (SIGILL)."""
+    def run(*args: str) -> bytes:
+        try:
+            return subprocess.run([compiler, *args], capture_output=True, timeout=30).stdout
+        except (OSError, subprocess.SubprocessError):
+            return b""
+
+    flags = b""
+    with contextlib.suppress(OSError):
+        flags = next((line for line in Path("/proc/cpuinfo").read_bytes().splitlines()
+                      if line.startswith(b"flags")), b"")
+    return b"\0".join([platform.machine().encode(), run("--version"), run("-march=native", "-Q", "--help=target"),
+                       flags])
+
+
 def _build() -> Path | None:
     compiler = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
     if compiler is None:
         return None
     source = SOURCE.read_bytes()
-    tag = hashlib.sha256(source + " ".join(CFLAGS).encode()).hexdigest()[:16]
+    tag = hashlib.sha256(source + " ".join(CFLAGS).encode() + _target(compiler)).hexdigest()[:16]
     out_dir = _cache_dir()
     target = out_dir / f"ring_gemm-{tag}.so"
     if target.is_file():
@@ -69,13 +88,17 @@ def library() -> ctypes.CDLL | None:
     _tried = True
     if os.environ.get("PRIVSWARM_NATIVE", "1") == "0":
         return None
-    path = _build()
-    if path is None:
+    try:  # any failure (no home, a read-only or noexec cache, a broken build) leaves torch's kernels
+        path = _build()
+        if path is None:
+            return None
+        lib = ctypes.CDLL(str(path))
+        lib.ring_gemm.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
+                                  ctypes.c_int64, ctypes.c_int64, ctypes.c_int64]
+        lib.ring_gemm.restype = None
+    except Exception as exc:  # noqa: BLE001
+        log.warning("native ring kernels not loaded (%s); using torch's", type(exc).__name__)
         return None
-    lib = ctypes.CDLL(str(path))
-    lib.ring_gemm.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
-                              ctypes.c_int64, ctypes.c_int64, ctypes.c_int64]
-    lib.ring_gemm.restype = None
     _lib = lib
     return lib
 
@@ -85,6 +108,10 @@ def ring_gemm(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor | None:
     lib = library()
     if lib is None:
         return None
+    if a.dtype != torch.int64 or b.dtype != torch.int64 or a.device.type != "cpu" or b.device.type != "cpu":
+        raise ValueError(f"ring_gemm takes int64 CPU tensors, got {a.dtype}/{a.device} and {b.dtype}/{b.device}")
+    if b.dim() != 2 or a.dim() < 1 or a.shape[-1] != b.shape[0]:
+        raise ValueError(f"ring_gemm: shapes {tuple(a.shape)} and {tuple(b.shape)} do not multiply")
     k, n = b.shape
     rows = a.numel() // k if k else int(torch.Size(a.shape[:-1]).numel())
     a2 = a.reshape(rows, k).contiguous()

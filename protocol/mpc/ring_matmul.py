@@ -4,7 +4,8 @@ torch's int64 matmul is exact mod 2^64 but not BLAS: ~0.2-0.5 G multiply-adds pe
 a few rows the product is faster as float64 BLAS products of the operands' limbs (LIMB_BITS), every partial
 sum an integer below 2^53.  A right operand used many times (a model's weight share: every decode step uses
 each matrix once) keeps its limb stacks (`RightLimbCache`), so a step of PREPARED_MIN_ROWS or more rows converts
-only the activations.
+only the activations. All of this is the fallback: where the native ring kernel is built (protocol.mpc.native), a
+matrix right operand goes to it, and no limbs are made.
 """
 
 from __future__ import annotations

@@ -13,9 +13,10 @@ trip, and the fix depends on which part dominates. With a profile attached (`Par
 - ``decode``: validating and copying the received frames,
 
 and counts the torch calls made in the window (a `TorchFunctionMode`: every torch function and tensor method called
-from Python, the unit whose fixed cost of a few microseconds dominates small-tensor rounds). Only counts and times
-are recorded, never a value. A profile slows the engine a little (two clock reads per phase and the mode's hook per
-torch call), so benchmarks report it beside, not instead of, their unprofiled figures.
+from Python on the party's own thread, the unit whose fixed cost of a few microseconds dominates small-tensor
+rounds; the mode is thread-local, so calls in protocol.mpc.parallel's branch threads are not counted). Only counts
+and times are recorded, never a value. A profile slows the engine a little (two clock reads per phase and the
+mode's hook per torch call), so benchmarks report it beside, not instead of, their unprofiled figures.
 """
 
 from __future__ import annotations

@@ -623,7 +623,7 @@ def test_a_node_waiting_on_a_killed_party_holds_within_two_decision_periods(daem
         time.sleep(0.3)
         assert node._call_started is not None
         assert daemons.kill_party(2) == -9
-        killed_at = time.monotonic()
+        killed_at = time.time()
         cycle.join(30)
         assert not cycle.is_alive()
         node.request_stop("test done")
@@ -634,7 +634,7 @@ def test_a_node_waiting_on_a_killed_party_holds_within_two_decision_periods(daem
         assert len(holds) == 1 and holds[0]["missing_parties"] == ["compute-server"], (records, box["rec"])
         assert node.client.calls[-1] == "hold"
         assert box["rec"]["decision"] == "source_error"
-        held_after_s = node.failsafe.lost_since - killed_at
+        held_after_s = holds[0]["t_action"] - killed_at  # when the hold was sent, not when the loss was seen
         assert held_after_s <= 2 * period_s, f"the hold came {held_after_s:.2f} s after the kill"
         print(f"failsafe hold {held_after_s:.3f} s after the kill ({holds[0].get('type')} record)")
     finally:

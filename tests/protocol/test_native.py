@@ -57,3 +57,21 @@ def test_a_fresh_cache_builds_the_kernel_once(tmp_path):
     assert all(r.returncode == 0 for r in runs), runs[0].stderr
     assert runs[0].stdout == runs[1].stdout  # the second process loads the first's build
     assert [p.name for p in tmp_path.iterdir()] == [os.path.basename(runs[0].stdout.strip())]
+
+
+def test_a_strided_weight_is_made_contiguous_once_and_its_product_is_exact(gen):
+    """With the native kernel the transposed LM head is not copied at every product: the cache keeps one
+    contiguous copy per name, and each session's wrapper gets it."""
+    from protocol.mpc import arith
+    from protocol.mpc.party import Party, new_session_id
+    from protocol.mpc.shares import AShare
+
+    party = Party(0, None, new_session_id())
+    head = AShare(party, random_int64((48, 16), gen), random_int64((48, 16), gen))
+    cache = arith.RightLimbCache()
+    first = cache.attach("head^T", AShare(party, head.a, head.b).T)
+    again = cache.attach("head^T", AShare(party, head.a, head.b).T)
+    assert first.a.is_contiguous() and first.a.data_ptr() == again.a.data_ptr()
+    assert cache.nbytes == 2 * 8 * 48 * 16
+    x = AShare(party, random_int64((3, 16), gen), random_int64((3, 16), gen))
+    assert torch.equal(arith.additive_matmul(x, again), x.a @ (head.a + head.b).T + x.b @ head.a.T)

@@ -53,9 +53,13 @@ def test_nothing_on_the_ground_going_home_or_between_calls(state):
     assert _decide(t, 0.0, service_lost=True, battery_pct=10.0, **state) is Action.NONE
 
 
-def test_a_battery_below_the_reserve_sends_the_uav_home_during_a_call():
-    assert _decide(_timer(), 0.0, battery_pct=29.9) is Action.LOW_BATTERY_RETURN
+def test_a_battery_below_the_reserve_sends_the_uav_home_during_a_call_once():
     assert _decide(_timer(), 0.0, battery_pct=30.0) is Action.NONE
+    t = _timer()
+    assert _decide(t, 0.0, battery_pct=29.9) is Action.LOW_BATTERY_RETURN
+    assert _decide(t, 0.5, battery_pct=29.8) is Action.NONE  # a return the guard refused is not retried each tick
+    assert _decide(t, 1.0, battery_pct=29.8, in_call=False) is Action.NONE
+    assert _decide(t, 1.5, battery_pct=29.7) is Action.LOW_BATTERY_RETURN  # the next call tries again
 
 
 class _SlowSecure:
@@ -110,9 +114,10 @@ def test_the_node_holds_then_returns_home_while_its_call_waits_on_a_lost_party(t
     rec = node.failsafe_tick(start + 1.0 + LOST_CYCLES * PERIOD_S)
     assert rec["trigger"] == "mpc_lost_return" and rec["failsafe"] == "lost_link_return", rec
     assert node.client.calls[-1] == "rtl" and node.mission.phase is Phase.RETURNING
-    node.source.release.set()  # the late command meets a UAV already on its way home
+    node.source.release.set()  # the late command, captioned before the return, must not undo it
     t.join(10)
-    assert box["rec"]["decision"] in {"approved", "refused", "continue"}
+    assert box["rec"]["decision"] == "superseded_by_failsafe" and box["rec"]["command"] == "Hold position for 5 s"
+    assert node.client.calls[-1] == "rtl" and node.mission.phase is Phase.RETURNING
 
 
 def test_the_node_goes_home_on_a_low_battery_without_waiting_for_its_call(tmp_path):
