@@ -40,7 +40,7 @@ from parties import generation
 from parties.link_check import LinkChecker
 from parties.programs import BENCHMARK, REGISTRY, UAV, ProgramError, authorize, elements, lookup
 from parties.schedule import DEFAULT_ARRIVAL_DEADLINE_S, Scheduler
-from protocol.mpc import io
+from protocol.mpc import io, native
 from protocol.mpc.errors import FrameError, ProtocolError
 from protocol.mpc.party import new_session_id
 from protocol.net import messages
@@ -221,11 +221,13 @@ class PartyDaemon:
                                                  bind=cfg.bind, access_control=acl, tuning=tuning,
                                                  ingress_size_limits=((self.keys.requests_to(self.index),
                                                                        request_link_limit),))
+        # The native ring kernel is built (or found) now, not inside the first session (protocol.mpc.native).
+        native_kernel = native.library() is not None
         self._open_network()
         self._links.start()
         log.info(_kv(event="started", role=self.role, deployment=cfg.deployment, tls=not cfg.insecure,
                      listen=cfg.bind or cfg.addresses[self.index], max_request_bytes=self._max_request_bytes,
-                     ops_for_uavs=cfg.serve_ops_to_uavs))
+                     ops_for_uavs=cfg.serve_ops_to_uavs, native_kernel=native_kernel))
 
     def _open_network(self) -> None:
         """Open the zenoh session and declare everything this party listens and publishes on."""
