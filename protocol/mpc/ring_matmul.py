@@ -95,7 +95,7 @@ def ring_matmul(a: torch.Tensor, b: torch.Tensor, prepared: RightLimbs | None = 
     below 2^53, summed with their shifts in int64.
     """
     if b.dim() == 2 and a.dim() >= 1 and a.dtype == RING_DTYPE and b.dtype == RING_DTYPE:
-        out = native.ring_gemm(a, b)  # one exact pass in C, 7-12x torch's int64 kernel (protocol.mpc.native)
+        out = native.ring_gemm(a, b)  # one exact pass in C, 6-10x torch's int64 kernel (protocol.mpc.native)
         if out is not None:
             return out
     k = a.shape[-1]
