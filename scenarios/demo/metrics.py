@@ -362,6 +362,12 @@ def obstacle_metrics(scenario, samples: list[dict], collisions: list[dict]) -> d
             "by_obstacle": dict(sorted(_count(names[e["obstacle"]] for e in encounters).items()))}
 
 
+def failsafe_counts(records: list[dict]) -> dict[str, int]:
+    """The failsafes the nodes took, by name: those of the decision cycle (in its records) and those of the failsafe
+    timer while a command was awaited (records of their own, "type": "failsafe"; uav_node.failsafe)."""
+    return _count(r["failsafe"] for r in records if r.get("type") in ("cycle", "failsafe") and r.get("failsafe"))
+
+
 def _count(items) -> dict[str, int]:
     out: dict[str, int] = defaultdict(int)
     for x in items:
@@ -459,6 +465,7 @@ def run_metrics(run, *, plaintext_check: bool, model_dir: Path | None, cpu_watts
     all_records = [r for u in range(run.n_uavs) for r in records[u]]
     decisions = _count(row["decision"] for row in rows)
     refusals = _count(row["refusal_reason"] for row in rows if row["refusal_reason"])
+    failsafes = failsafe_counts(all_records)
     valid = sum(1 for row in rows if row["parsed"])
     answered = sum(1 for row in rows if row["parsed"] is not None)
     ended = {}
@@ -492,7 +499,7 @@ def run_metrics(run, *, plaintext_check: bool, model_dir: Path | None, cpu_watts
     out = {
         "run": run.as_dict(), "source": source,
         "records": record_coverage(run_dir, records, rows, batches, source),
-        "cycles": len(rows), "decisions": decisions, "refusals": refusals,
+        "cycles": len(rows), "decisions": decisions, "refusals": refusals, "failsafes": failsafes,
         "command_validity": round(valid / answered, 4) if answered else None,
         "agreement_with_expert": round(sum(1 for row in rows if row["agrees_with_expert"]) / answered, 4)
         if answered else None,

@@ -247,6 +247,7 @@ def write_report(report_dir: Path, metrics: dict) -> Path:
                   "| metric | value |", "|---|---|",
                   f"| decision cycles | {m['cycles']} ({', '.join(f'{a} {b}' for a, b in m['decisions'].items())}) |",
                   f"| refusals by reason | {m['refusals'] or '-'} |",
+                  f"| failsafes (cycle and timer) | {m.get('failsafes') or '-'} |",
                   f"| mission completed | {m['mission']['completed']} ({m['mission']['sim_seconds']} s simulated, "
                   f"{run['wall_s']} s wall) |",
                   f"| collisions (MuJoCo contacts) | {m['collisions']['count']} {m['collisions']['by_other'] or ''} |",
