@@ -632,14 +632,14 @@ class UavNode:
         return code
 
     def shutdown(self, code: int) -> None:
-        shutdown_results: list[str] = []
         self.stop_event.set()  # the failsafe timer ends before the records it writes to are closed
         if self._watchdog is not None:
             self._watchdog.join(timeout=2.0)
         with self._act_lock:  # a failsafe action still running finishes before the shutdown's own
-            self._shutdown_locked(shutdown_results, code)
+            self._shutdown_locked(code)
 
-    def _shutdown_locked(self, shutdown_results: list[str], code: int) -> None:
+    def _shutdown_locked(self, code: int) -> None:
+        shutdown_results: list[str] = []
         if self.executor is not None:
             self.executor.close()
         if self.client is not None:

@@ -157,33 +157,27 @@ class Party:
         label = self.meter.current
         sent: dict[int, int] = {}
         for to, tensor in sends.items():
-            frame = framing.encode_frame(
-                tensor,
-                session_id=self.session_id,
-                seq=self._send_seq[to],
-                sender=self.index,
-                receiver=to,
-                label=label,
-            )
-            self._send_seq[to] += 1
+            frame = self._frame_to(to, tensor, label)
             self.transport.send(to, frame)
             sent[to] = len(frame) - framing.HEADER_BYTES
         self.meter.record_round(sent)
-        received: dict[int, torch.Tensor] = {}
-        for frm, (shape, dtype) in expect.items():
-            frame = self.transport.recv(frm, self.timeout_s, label)
-            received[frm] = framing.decode_frame(
-                frame,
-                session_id=self.session_id,
-                seq=self._recv_seq[frm],
-                sender=frm,
-                receiver=self.index,
-                label=label,
-                shape=tuple(shape),
-                dtype=dtype,
-            )
-            self._recv_seq[frm] += 1
-        return received
+        return {frm: self._tensor_from(frm, self.transport.recv(frm, self.timeout_s, label), label, shape, dtype)
+                for frm, (shape, dtype) in expect.items()}
+
+    def _frame_to(self, to: int, tensor: torch.Tensor, label: str) -> bytes:
+        """The next frame of the link to `to` (its sequence number taken)."""
+        frame = framing.encode_frame(tensor, session_id=self.session_id, seq=self._send_seq[to], sender=self.index,
+                                     receiver=to, label=label)
+        self._send_seq[to] += 1
+        return frame
+
+    def _tensor_from(self, frm: int, frame: bytes, label: str, shape: tuple[int, ...], dtype: torch.dtype
+                     ) -> torch.Tensor:
+        """A received frame checked against what the protocol expects (then its sequence number counted)."""
+        tensor = framing.decode_frame(frame, session_id=self.session_id, seq=self._recv_seq[frm], sender=frm,
+                                      receiver=self.index, label=label, shape=tuple(shape), dtype=dtype)
+        self._recv_seq[frm] += 1
+        return tensor
 
     def _exchange_profiled(self, sends: dict[int, torch.Tensor], expect: dict[int, tuple[tuple[int, ...], torch.dtype]],
                            prof: RoundProfile) -> dict[int, torch.Tensor]:
@@ -192,10 +186,8 @@ class Party:
         t = prof.begin_round()
         sent: dict[int, int] = {}
         for to, tensor in sends.items():
-            frame = framing.encode_frame(tensor, session_id=self.session_id, seq=self._send_seq[to],
-                                         sender=self.index, receiver=to, label=label)
+            frame = self._frame_to(to, tensor, label)
             t = prof.phase("encode", t)
-            self._send_seq[to] += 1
             self.transport.send(to, frame)
             t = prof.phase("send", t)
             sent[to] = len(frame) - framing.HEADER_BYTES
@@ -204,10 +196,7 @@ class Party:
         for frm, (shape, dtype) in expect.items():
             frame = self.transport.recv(frm, self.timeout_s, label)
             t = prof.phase("wait", t)
-            received[frm] = framing.decode_frame(frame, session_id=self.session_id, seq=self._recv_seq[frm],
-                                                 sender=frm, receiver=self.index, label=label,
-                                                 shape=tuple(shape), dtype=dtype)
+            received[frm] = self._tensor_from(frm, frame, label, shape, dtype)
             t = prof.phase("decode", t)
-            self._recv_seq[frm] += 1
         prof.end_round()
         return received

@@ -79,10 +79,9 @@ class RoundProfile:
         self.process_cpu_s += time.process_time() - self._started[1]
 
     def begin_round(self) -> float:
-        """The compute phase ends here; returns the clock for the phases of this round."""
+        """The compute phase ends here (called only while active); returns the clock for this round's phases."""
         now = time.perf_counter()
-        if self._mark is not None:
-            self.seconds["compute"] += now - self._mark
+        self.seconds["compute"] += now - self._mark  # type: ignore[operator]
         return now
 
     def phase(self, name: str, since: float) -> float:
@@ -92,8 +91,7 @@ class RoundProfile:
 
     def end_round(self) -> None:
         self.rounds += 1
-        if self._mark is not None:
-            self._mark = time.perf_counter()
+        self._mark = time.perf_counter()
 
     def per_round_us(self) -> dict[str, float]:
         """Microseconds per round of each phase, the torch calls per round, and the process CPU per round."""
