@@ -11,7 +11,8 @@ import torch
 from parties.lean_model import PROMPT_BPE, PROMPT_NUMBERS, LeanCommandModel, LeanConfig, is_lean_dir, load, save
 from uav_node.language import codec, commands
 
-__all__ = ["PROMPT_BPE", "PROMPT_NUMBERS", "LeanCommandModel", "LeanConfig", "config_for", "decode_texts",
+__all__ = ["COPY", "INCREMENT", "PROMPT_BPE", "PROMPT_NUMBERS", "LeanCommandModel", "LeanConfig", "config_for",
+           "copy_map", "decode_texts",
            "is_lean_dir", "left_pad", "load", "prompt_ids", "save", "targets"]
 
 
@@ -19,6 +20,25 @@ def config_for(vocab_size: int, n_positions: int, **shape: int) -> LeanConfig:
     """A lean model writing this codec's commands."""
     return LeanConfig(vocab_size=vocab_size, n_positions=n_positions, n_slots=codec.MAX_COMMAND_TOKENS,
                       n_out=codec.VOCAB_SIZE, **shape)
+
+
+COPY = "copy"
+INCREMENT = "increment"
+COPY_KINDS = (COPY, INCREMENT)
+"""A copy head's map: COPY writes a prompt's number or zone token as itself; INCREMENT writes a digit pair as the
+next one (a climb's altitude is the caption's whole-metre building height + 10 m: the same low pair, the high pair
+plus one; uav_node.language.expert.CLIMB_MARGIN_M)."""
+
+
+def copy_map(kind: str, base: int) -> tuple[tuple[int, int], ...]:
+    """The (prompt id, output id) pairs of a copy head for prompts whose number tokens start at `base`
+    (command_model.prompt_numbers)."""
+    pairs, neg_high = codec.number_token_ids()
+    if kind == COPY:
+        return tuple((base + t, t) for t in (*pairs, *neg_high))
+    if kind == INCREMENT:
+        return tuple((base + t, t + 1) for t in pairs[:-1])
+    raise ValueError(f"unknown copy head {kind!r}: one of {COPY_KINDS}")
 
 
 def check_codec(cfg: LeanConfig) -> None:

@@ -58,6 +58,11 @@ class LeanTrainConfig:
     """A GPT-2 conversion's attention and MLP functions (parties.lean_model.LeanConfig); a lean init keeps its own."""
     tokenizer: str | None = None
     """The BPE tokenizer's directory (default: init_from's)."""
+    copy_heads: list[str] = field(default_factory=list)
+    """Copy heads (command_model.lean.COPY_KINDS) to add to a model that has none; a model with some keeps its own."""
+    copy_dim: int = 32
+    copy_lr_scale: float = 5.0
+    """The copy heads' learning rate relative to lr when they are new (the trunk is already trained)."""
 
 
 def extend_for_numbers(model: lean.LeanCommandModel, tok) -> lean.LeanCommandModel:
@@ -80,6 +85,20 @@ def extend_for_numbers(model: lean.LeanCommandModel, tok) -> lean.LeanCommandMod
             if len(chars) == 2 and chars.isdigit():
                 ids = [tok.convert_tokens_to_ids(ch) for ch in (["-"] if name.startswith("-") else []) + list(chars)]
                 out.wte.weight[base + t] = old[ids].mean(0)
+    return out
+
+
+def with_copy_heads(model: lean.LeanCommandModel, kinds: list[str], copy_dim: int,
+                    tok) -> lean.LeanCommandModel:
+    """The model with new copy heads (parties.lean_model), its other weights kept; needs the numbers prompt."""
+    if model.cfg.prompt != lean.PROMPT_NUMBERS:
+        raise ValueError("copy heads read number tokens: the model needs the prompt format " + lean.PROMPT_NUMBERS)
+    maps = tuple(lean.copy_map(k, len(tok)) for k in kinds)
+    cfg = dataclasses.replace(model.cfg, copy_maps=maps, copy_dim=copy_dim)
+    out = lean.LeanCommandModel(cfg)
+    missing, unexpected = out.load_state_dict(model.state_dict(), strict=False)
+    if unexpected or any(not n.startswith("copy_") for n in missing):
+        raise RuntimeError(f"weights not carried over: {unexpected} {missing}")
     return out
 
 
@@ -191,6 +210,9 @@ def train(cfg: LeanTrainConfig) -> dict:
         from_gpt2(Path(cfg.init_from), None, pad_id, attention=cfg.attention, mlp=cfg.mlp)
     if cfg.prompt == lean.PROMPT_NUMBERS:
         model = extend_for_numbers(model, tok)
+    new_copy = bool(cfg.copy_heads) and not model.cfg.n_copy
+    if new_copy:
+        model = with_copy_heads(model, cfg.copy_heads, cfg.copy_dim, tok).train()
     excluded = {r["caption"] for split in cfg.exclude for r in read_jsonl(Path(split))}
     val_rows = read_jsonl(Path(cfg.val), cfg.val_limit)
     excluded |= {r["caption"] for r in val_rows}
@@ -211,11 +233,17 @@ def train(cfg: LeanTrainConfig) -> dict:
     if not warm:
         calibrate(model, prompts[:256], pad_id)
     start_exact, start_loss = exact_match(model, val_prompts, val_ys, pad_id)
-    decay, no_decay = [], []
+    decay, no_decay, copy = [], [], []
     for name, p in model.named_parameters():
-        (no_decay if p.dim() < 2 or "scale" in name else decay).append(p)
-    opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
-                             {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr)
+        if new_copy and name.startswith("copy_"):
+            copy.append(p)
+        else:
+            (no_decay if p.dim() < 2 or "scale" in name else decay).append(p)
+    groups = [{"params": decay, "weight_decay": cfg.weight_decay, "lr_scale": 1.0},
+              {"params": no_decay, "weight_decay": 0.0, "lr_scale": 1.0}]
+    if copy:
+        groups.append({"params": copy, "weight_decay": 0.0, "lr_scale": cfg.copy_lr_scale})
+    opt = torch.optim.AdamW(groups, lr=cfg.lr)
     budget = cfg.max_minutes * 60.0
     started = time.perf_counter()
     history = [{"step": 0, "val_exact": start_exact, "val_loss": start_loss, "elapsed_s": 0.0}]
@@ -234,7 +262,7 @@ def train(cfg: LeanTrainConfig) -> dict:
             warm = min(1.0, (step + 1) / cfg.warmup_steps)
             lr = cfg.lr * warm * (cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * frac)))
             for g in opt.param_groups:
-                g["lr"] = lr
+                g["lr"] = lr * g["lr_scale"]
             ids, lens = left_pad([prompts[i] for i in idx], pad_id)
             y = torch.tensor([ys[i] for i in idx])
             logits = model(ids, lens)

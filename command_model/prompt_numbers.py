@@ -7,9 +7,10 @@ pairs from the BPE's single digits and a decimal point; and a number takes two p
 five, which shortens the secure pass (its bytes grow with the prompt).
 
 A number here is a run of digits with an optional one-digit decimal part and an optional minus sign, not attached to
-a letter, '#' or another number ("NFZ-15", "M1", "uav-3", "#4" and "14.95" stay BPE text), whose value the encoding
-has tokens for (codec.number_tokens). Prompt ids: the BPE's ids below `base` (the tokenizer's vocabulary size), a
-number token `t` as `base + t`.
+a letter, '#' or another number ("M1", "uav-3", "#4" and "14.95" stay BPE text), whose value the encoding has
+tokens for (codec.number_tokens). A zone name "NFZ-k" is the text "NFZ-" then the zone's token, as a Reroute writes
+it (codec.zone_token), so the model copies it like a number. Prompt ids: the BPE's ids below `base` (the
+tokenizer's vocabulary size), a number or zone token `t` as `base + t`.
 """
 
 from __future__ import annotations
@@ -21,14 +22,31 @@ from uav_node.language import codec
 
 _NUMBER = re.compile(r"-?\d+(?:\.\d+)?")
 _ATTACHED = re.compile(r"[A-Za-z0-9#.]")
+_ZONE = re.compile(r"(?<![A-Za-z0-9])NFZ-([1-9][0-9]?)(?![0-9]|\.[0-9])")
+
+
+class Zone(int):
+    """A zone's k in split_numbers' output (an int subclass, so pieces stay text and integers)."""
+
+    def __repr__(self) -> str:
+        return f"Zone({int(self)})"
 
 
 def split_numbers(text: str) -> list[str | int]:
-    """The caption as text pieces and numbers (integer tenths), in order."""
+    """The caption as text pieces, numbers (integer tenths) and zones (Zone(k)), in order."""
     out: list[str | int] = []
     at = 0
+    zones = {m.start(1): m for m in _ZONE.finditer(text)}
     for m in _NUMBER.finditer(text):
         start, raw = m.start(), m.group(0)
+        zone = zones.get(start) or zones.get(start + 1)
+        if zone is not None and zone.end(1) == m.end():  # "NFZ-15": the number's match is "-15"
+            cut = zone.start(1)
+            if cut > at:
+                out.append(text[at:cut])
+            out.append(Zone(int(zone.group(1))))
+            at = zone.end(1)
+            continue
         if start > 0 and _ATTACHED.match(text[start - 1]):
             continue  # "M1", "x1.5", and "NFZ-15" (a hyphen after a letter: a name, not a sign)
         end = m.end()
@@ -62,6 +80,8 @@ def encode_prompts(tokenizer, captions: list[str]) -> list[list[int]]:
         for p in row:
             if isinstance(p, str):
                 prompt += next(ids)
+            elif isinstance(p, Zone):
+                prompt.append(base + codec.zone_token(int(p)))
             else:
                 prompt += [base + t for t in codec.number_tokens(p)]
         out.append(prompt)

@@ -7,8 +7,9 @@ public is the prompt's length (the batch's shapes) and the model.
 
 Rounds (the README's protocol table): the embedding's one-hot product 1; per block a linear map with its truncation
 2 each (four of them), the scores' product with the public 1/L folded into its truncation 2, the attention's and the
-MLP's ReLU 10 each, the weights-times-values product 2: 32 per block; the head 2; the argmax over the head's
-outputs by the tournament's cost model.
+MLP's ReLU 10 each, the weights-times-values product 2: 32 per block; the head 2; with copy heads, their query and
+key maps 2 each, the scores 2, their ReLU 10 and the product with the public map of the prompt's one-hot 1 (no
+truncation: the map is 0/1 at frac 0); the argmax over the head's outputs by the tournament's cost model.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from dataclasses import dataclass, field
 import torch
 
 from parties.gpt2 import attach_limbs, weight
-from parties.lean_model import ATTN_SCALE_BITS, LeanConfig, layout
+from parties.lean_model import ATTN_SCALE_BITS, LeanConfig, layout, prompt_mask
 from protocol.mpc import approx, arith, compare, nonlinear
 from protocol.mpc.arith import RightLimbCache
 from protocol.mpc.errors import ProtocolError
@@ -137,10 +138,33 @@ class SecureLean:
         x = self.embed(onehot, positions)
         last = self.cfg.n_layer - 1
         for i in range(self.cfg.n_layer):
+            if i == last:
+                keys_in = x[:, :total]
             x = self._attention(i, x, mask, mult, self.cfg.n_slots if i == last else None)
             x = self._mlp(i, x)
         with self.party.label("lm_head"):
-            return arith.linear(x, self.w("head.weight"), self.w("head.bias"))
+            logits = arith.linear(x, self.w("head.weight"), self.w("head.bias"))
+        if self.cfg.n_copy:
+            logits = logits + self._copy(x, keys_in, onehot, prompt_mask(lengths, total))
+        return logits
+
+    def _copy(self, slots: AShare, keys_in: AShare, onehot: AShare, real: torch.Tensor) -> AShare:
+        """The copy heads' logits (B, n_slots, n_out): ReLU(q k^T) over the real prompt positions, times each
+        position's one-hot through the head's public map (parties.lean_model.LeanCommandModel.copy_logits)."""
+        c = self.cfg
+        bsz, n_s, _ = slots.shape
+        total = keys_in.shape[1]
+        with self.party.label("copy"):
+            q = arith.linear(slots, self.w("copy.q.weight"), self.w("copy.q.bias"))
+            k = arith.linear(keys_in, self.w("copy.k.weight"), self.w("copy.k.bias"))
+            q = q.reshape(bsz, n_s, c.n_copy, c.copy_dim).permute(0, 2, 1, 3)
+            k = k.reshape(bsz, total, c.n_copy, c.copy_dim).permute(0, 2, 1, 3)
+            weights = compare.relu(arith.matmul(q, k.transpose(-1, -2)))  # (B, H, S, P)
+            keep = real[:, None, None, :].to(RING_DTYPE)
+            weights = AShare(self.party, weights.a * keep, weights.b * keep, weights.frac)
+            values = AShare(self.party, _mapped(onehot.a, c), _mapped(onehot.b, c), onehot.frac)  # (B, H, P, n_out)
+            out = arith.matmul(weights, values)  # frac F x frac 0: one resharing, no truncation
+            return out.sum(1)
 
     def generate(self, onehot: AShare, lengths: list[int]) -> AShare:
         """Shared token ids (B, n_slots) at frac 0: every slot's argmax, for every request the same pass."""
@@ -150,6 +174,17 @@ class SecureLean:
                 hot = compare.argmax(logits, dim=-1)  # (B, n_slots, n_out), frac 0
         index = torch.arange(self.cfg.n_out, dtype=RING_DTYPE)
         return AShare(self.party, (hot.a * index).sum(-1), (hot.b * index).sum(-1), 0)
+
+
+def _mapped(share: torch.Tensor, cfg: LeanConfig) -> torch.Tensor:
+    """One share of the prompt's one-hot (B, P, V) through each copy map: (B, H, P, n_out). A map sends each prompt id
+    to at most one output id, so this is a column gather and a sum, exact mod 2^64 and local."""
+    out = torch.zeros(share.shape[0], cfg.n_copy, share.shape[1], cfg.n_out, dtype=share.dtype)
+    for h, pairs in enumerate(cfg.copy_maps):
+        src = torch.tensor([a for a, _ in pairs], dtype=torch.long)
+        dst = torch.tensor([b for _, b in pairs], dtype=torch.long)
+        out[:, h].index_add_(-1, dst, share[..., src])
+    return out
 
 
 def _public(party: Party, value: torch.Tensor, frac: int) -> AShare:

@@ -14,6 +14,13 @@ model keeps only ops with a cheap secure protocol and runs one forward pass per 
   command, uav_node.language.codec); slot k's output is the command's k-th token. Every request runs the same pass, so
   nothing about the command changes what the parties compute or send, and there are no sequential decode steps.
 - **An LM head over the codec's 173 tokens only**, so the secure argmax is one all-pairs comparison layer.
+- **Copy heads** (a pointer-generator, See et al., arXiv 1704.04368, with ReLU in place of softmax): most of a
+  command's numbers are the caption's own, written in the prompt as the same tokens (command_model.prompt_numbers).
+  Each copy head scores every prompt position from each slot, ReLU(q k^T), and adds to the slot's logits the
+  scores times a public map of the position's token (``copy_maps``: prompt id -> output id, e.g. a number token to
+  itself, or a high digit pair to the next one for a climb's height + 10 m). The map is public, so the values cost
+  nothing; the scores cost one product and a ReLU, and the sum one more product (about 13 rounds in all). A slot
+  then only has to point at the right number, which a one-pass model learns far more easily than to write it.
 
 The float forward here is what the parties compute, up to fixed-point rounding: `parties.lean` evaluates exactly these
 functions on shares. It lives beside the secure model (as `parties.mpc_aware` does for GPT-2) because parties import
@@ -46,6 +53,9 @@ longest prompt plus slots is far less: < 0.1 % for L <= 8 and 0.5 % at L = 40), 
 |q k^T| < 2^10 at 2F = 36 fractional bits times 2^12 is below 2^58 < 2^62 (protocol.mpc.ring.TRUNC_SAFE_BITS)."""
 
 
+DEFAULT_COPY_DIM = 32
+
+
 @dataclass(frozen=True)
 class LeanConfig:
     vocab_size: int  # the prompt tokenizer's vocabulary
@@ -65,19 +75,43 @@ class LeanConfig:
     """How a caption becomes prompt ids (command_model.lean.prompt_ids): PROMPT_BPE, the BPE tokenizer alone, or
     PROMPT_NUMBERS, its numbers as command-encoding tokens (command_model.prompt_numbers). The parties do not read
     it: to them the prompt is a one-hot over vocab_size."""
+    copy_maps: tuple[tuple[tuple[int, int], ...], ...] = ()
+    """One public map per copy head, as (prompt id, output id) pairs; () for a model without copy heads."""
+    copy_dim: int = 32  # DEFAULT_COPY_DIM
+    """Each copy head's query and key width."""
     model_type: str = MODEL_TYPE
 
     def __post_init__(self) -> None:
         if self.attention not in ATTENTIONS or self.mlp not in MLPS or self.prompt not in PROMPTS:
             raise ValueError(f"attention {self.attention!r}, mlp {self.mlp!r} or prompt {self.prompt!r} is not one of "
                              f"{ATTENTIONS}, {MLPS}, {PROMPTS}")
+        maps = tuple(tuple((int(a), int(b)) for a, b in m) for m in self.copy_maps)
+        object.__setattr__(self, "copy_maps", maps)
+        for m in maps:
+            if any(not (0 <= a < self.vocab_size and 0 <= b < self.n_out) for a, b in m) or \
+                    len({a for a, _ in m}) != len(m):
+                raise ValueError("a copy map must send distinct prompt ids to output ids within the vocabularies")
+        if not maps:  # without copy heads their width means nothing: one config, one form
+            object.__setattr__(self, "copy_dim", DEFAULT_COPY_DIM)
+        if maps and self.copy_dim < 1:
+            raise ValueError(f"copy_dim {self.copy_dim} must be positive")
+
+    @property
+    def n_copy(self) -> int:
+        return len(self.copy_maps)
 
     @property
     def head_dim(self) -> int:
         return self.n_embd // self.n_head
 
     def save(self, directory: Path) -> None:
-        (directory / CONFIG_FILE).write_text(json.dumps(asdict(self), indent=2) + "\n")
+        raw = asdict(self)
+        maps = raw.pop("copy_maps")
+        text = json.dumps(raw, indent=2)
+        # the maps one line each: a pair per line would make the file thousands of lines long
+        rows = ",\n    ".join(json.dumps([list(p) for p in m], separators=(",", ":")) for m in maps)
+        text = text[:-2] + ',\n  "copy_maps": [' + (f"\n    {rows}\n  " if maps else "") + "]\n}"
+        (directory / CONFIG_FILE).write_text(text + "\n")
 
     @classmethod
     def load(cls, directory: Path) -> LeanConfig:
@@ -98,6 +132,21 @@ def is_lean_dir(directory: Path) -> bool:
 def length_scale(lengths: torch.Tensor) -> torch.Tensor:
     """The quantised 1/L the parties apply: round(2^K / L) / 2^K (K = ATTN_SCALE_BITS)."""
     return torch.round(2.0**ATTN_SCALE_BITS / lengths.to(torch.float64)) / 2.0**ATTN_SCALE_BITS
+
+
+def copy_table(cfg: LeanConfig) -> torch.Tensor:
+    """The copy maps as 0/1 matrices (n_copy, vocab_size, n_out): a prompt one-hot times one is the head's values."""
+    table = torch.zeros(cfg.n_copy, cfg.vocab_size, cfg.n_out)
+    for h, pairs in enumerate(cfg.copy_maps):
+        for a, b in pairs:
+            table[h, a, b] = 1.0
+    return table
+
+
+def prompt_mask(lengths: list[int], total: int) -> torch.Tensor:
+    """(B, total) True at the real (not padding) prompt positions of left-padded prompts: what a copy head reads."""
+    pad = torch.tensor([total - n for n in lengths])[:, None]
+    return torch.arange(total)[None, :] >= pad
 
 
 def layout(lengths: list[int], total: int, n_slots: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -169,6 +218,16 @@ class LeanCommandModel(nn.Module):
         self.blocks = nn.ModuleList(LeanBlock(cfg) for _ in range(cfg.n_layer))
         self.scale_f = nn.Parameter(torch.ones(()))
         self.head = nn.Linear(cfg.n_embd, cfg.n_out)
+        if cfg.n_copy:
+            width = cfg.n_copy * cfg.copy_dim
+            self.copy_q = nn.Linear(cfg.n_embd, width)
+            self.copy_k = nn.Linear(cfg.n_embd, width)
+            # q starts at zero so that a new head adds nothing until trained (k's spread gives q its gradient)
+            nn.init.zeros_(self.copy_q.weight)
+            nn.init.normal_(self.copy_k.weight, std=0.02)
+            nn.init.zeros_(self.copy_q.bias)
+            nn.init.zeros_(self.copy_k.bias)
+            self.register_buffer("copy_values", copy_table(cfg), persistent=False)
 
     def embed(self, ids: torch.Tensor, positions: torch.Tensor) -> torch.Tensor:
         """ids (B, P) left-padded prompt tokens; positions (B, P + n_slots)."""
@@ -184,9 +243,27 @@ class LeanCommandModel(nn.Module):
             for block in self.blocks[:upto]:
                 x = block(x, mask, inv_len)
             return x
+        last = len(self.blocks) - 1
         for i, block in enumerate(self.blocks):
-            x = block(x, mask, inv_len, self.cfg.n_slots if i == len(self.blocks) - 1 else None)
-        return self.head(self.scale_f * x)
+            if i == last:
+                keys_in = block.scale_1 * x[:, :ids.shape[1]]  # what the last block's attention reads
+            x = block(x, mask, inv_len, self.cfg.n_slots if i == last else None)
+        out = self.scale_f * x
+        logits = self.head(out)
+        if self.cfg.n_copy:
+            logits = logits + self.copy_logits(out, keys_in, ids, prompt_mask(lengths, ids.shape[1]))
+        return logits
+
+    def copy_logits(self, slots: torch.Tensor, keys_in: torch.Tensor, ids: torch.Tensor,
+                    real: torch.Tensor) -> torch.Tensor:
+        """(B, n_slots, n_out): per head, ReLU(q k^T) over the real prompt positions times their mapped tokens."""
+        b, n_s, _ = slots.shape
+        h, dc = self.cfg.n_copy, self.cfg.copy_dim
+        q = self.copy_q(slots).view(b, n_s, h, dc).transpose(1, 2)  # (B, H, S, dc)
+        k = self.copy_k(keys_in).view(b, -1, h, dc).transpose(1, 2)  # (B, H, P, dc)
+        weights = torch.relu(q @ k.transpose(-1, -2)) * real[:, None, None, :].to(q.dtype)
+        values = self.copy_values[:, ids].transpose(0, 1)  # (B, H, P, n_out)
+        return (weights @ values).sum(1)
 
     @torch.no_grad()
     def predict(self, ids: torch.Tensor, lengths: list[int]) -> torch.Tensor:
@@ -214,6 +291,11 @@ class LeanCommandModel(nn.Module):
             out[p + "out.weight"], out[p + "out.bias"] = blk.c_out.weight.detach().t(), blk.c_out.bias.detach()
         out["head.weight"] = self.head.weight.detach().t() * self.scale_f.detach()  # (d, n_out)
         out["head.bias"] = self.head.bias.detach()
+        if self.cfg.n_copy:
+            out["copy.q.weight"] = self.copy_q.weight.detach().t() * self.scale_f.detach()
+            out["copy.q.bias"] = self.copy_q.bias.detach()
+            out["copy.k.weight"] = self.copy_k.weight.detach().t() * self.blocks[-1].scale_1.detach()
+            out["copy.k.bias"] = self.copy_k.bias.detach()
         return {k: v.contiguous().to(torch.float32) for k, v in out.items()}
 
     def load_exported(self, state: dict[str, torch.Tensor]) -> None:
@@ -241,6 +323,11 @@ class LeanCommandModel(nn.Module):
             self.head.weight.copy_(state["head.weight"].t())
             self.head.bias.copy_(state["head.bias"])
             self.scale_f.fill_(1.0)
+            if self.cfg.n_copy:
+                for name in ("q", "k"):
+                    lin = getattr(self, f"copy_{name}")
+                    lin.weight.copy_(state[f"copy.{name}.weight"].t())
+                    lin.bias.copy_(state[f"copy.{name}.bias"])
 
 
 def expected_weights(cfg: LeanConfig) -> list[tuple[str, tuple[int, ...]]]:
@@ -253,7 +340,11 @@ def expected_weights(cfg: LeanConfig) -> list[tuple[str, tuple[int, ...]]]:
                   (p + "proj.weight", (d, d)), (p + "proj.bias", (d,)),
                   (p + "fc.weight", (d, inner)), (p + "fc.bias", (inner,)),
                   (p + "out.weight", (inner, d)), (p + "out.bias", (d,))]
-    return specs + [("head.weight", (d, cfg.n_out)), ("head.bias", (cfg.n_out,))]
+    specs += [("head.weight", (d, cfg.n_out)), ("head.bias", (cfg.n_out,))]
+    if cfg.n_copy:
+        w = cfg.n_copy * cfg.copy_dim
+        specs += [("copy.q.weight", (d, w)), ("copy.q.bias", (w,)), ("copy.k.weight", (d, w)), ("copy.k.bias", (w,))]
+    return specs
 
 
 def save(model: LeanCommandModel, directory: Path) -> None:

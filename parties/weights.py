@@ -106,6 +106,10 @@ class ModelConfig(BaseModel):
     """Lean only: its attention function (parties.lean_model.LeanConfig.attention)."""
     mlp: str | None = None
     """Lean only: its MLP's activation (parties.lean_model.LeanConfig.mlp)."""
+    copy_maps: list[list[tuple[int, int]]] | None = None
+    """Lean only, with copy heads: each head's public map (parties.lean_model.LeanConfig.copy_maps)."""
+    copy_dim: int | None = None
+    """Lean only, with copy heads: their query and key width."""
 
     @property
     def is_lean(self) -> bool:
@@ -125,7 +129,9 @@ class ModelConfig(BaseModel):
             raise WeightError("this is a GPT-2, not a lean command model")
         return LeanConfig(vocab_size=self.vocab_size, n_positions=self.n_positions, n_layer=self.n_layer,
                           n_embd=self.n_embd, n_head=self.n_head, n_inner=self.n_inner, n_slots=self.n_slots,
-                          n_out=self.n_out, attention=self.attention or "relu", mlp=self.mlp or "relu")
+                          n_out=self.n_out, attention=self.attention or "relu", mlp=self.mlp or "relu",
+                          copy_maps=tuple(tuple(m) for m in self.copy_maps or ()),
+                          **({"copy_dim": self.copy_dim} if self.copy_dim is not None else {}))
 
     def canonical(self) -> dict:
         return self.model_dump(exclude_none=True)
@@ -138,7 +144,9 @@ class ModelConfig(BaseModel):
         return cls(n_layer=cfg.n_layer, n_embd=cfg.n_embd, n_head=cfg.n_head, vocab_size=cfg.vocab_size,
                    n_positions=cfg.n_positions, n_inner=cfg.n_inner, layer_norm_epsilon=LEAN_NO_EPSILON,
                    activation_function=cfg.mlp, tied=False, family=LEAN_FAMILY, n_slots=cfg.n_slots, n_out=cfg.n_out,
-                   attention=cfg.attention, mlp=cfg.mlp)
+                   attention=cfg.attention, mlp=cfg.mlp,
+                   copy_maps=[list(m) for m in cfg.copy_maps] if cfg.n_copy else None,
+                   copy_dim=cfg.copy_dim if cfg.n_copy else None)
 
 
 class FixedPoint(BaseModel):
@@ -256,9 +264,14 @@ def _check_config_values(config: ModelConfig, where: str) -> None:
         if config.attention not in LEAN_ATTENTIONS or config.mlp not in LEAN_MLPS:
             raise WeightError(f"{where}: a lean model's attention is one of {LEAN_ATTENTIONS} and its MLP one of "
                               f"{LEAN_MLPS}, got {config.attention!r} and {config.mlp!r}")
+        try:
+            config.lean_config()  # the copy maps' ids and their width
+        except ValueError as exc:
+            raise WeightError(f"{where}: {exc}") from None
         return
-    if any(v is not None for v in (config.n_slots, config.n_out, config.attention, config.mlp)):
-        raise WeightError(f"{where}: n_slots, n_out, attention and mlp belong to a lean model")
+    if any(v is not None for v in (config.n_slots, config.n_out, config.attention, config.mlp, config.copy_maps,
+                                   config.copy_dim)):
+        raise WeightError(f"{where}: n_slots, n_out, attention, mlp and the copy heads belong to a lean model")
     if not config.layer_norm_epsilon > 0:
         raise WeightError(f"{where}: layer_norm_epsilon must be positive, got {config.layer_norm_epsilon}")
 

@@ -10,7 +10,7 @@ import torch
 
 from command_model import DEFAULT_MODEL_DIR, lean
 from command_model.lean_train import extend_for_numbers
-from command_model.prompt_numbers import encode_prompts, split_numbers
+from command_model.prompt_numbers import Zone, encode_prompts, split_numbers
 from command_model.tokenizer import COMMAND_TOKEN, load_tokenizer
 from uav_node.language import codec
 from uav_node.language import commands as c
@@ -23,8 +23,8 @@ def tok():
 
 def test_split_numbers_keeps_names_and_unencodable_numbers_as_text():
     got = split_numbers("NFZ-15 at (59,17,-30), z=-30; 14.95 m, 28.4%, M1 #4 09:25 -2°C 1200 m uav-3 -0.5")
-    assert got == ["NFZ-15 at (", 590, ",", 170, ",", -300, "), z=", -300, "; 14.95 m, ", 284, "%, M1 #4 ", 90,
-                   ":", 250, " ", -20, "°C 1200 m uav-3 ", -5]
+    assert got == ["NFZ-", Zone(15), " at (", 590, ",", 170, ",", -300, "), z=", -300, "; 14.95 m, ", 284,
+                   "%, M1 #4 ", 90, ":", 250, " ", -20, "°C 1200 m uav-3 ", -5]
     assert split_numbers("no numbers") == ["no numbers"]
     assert split_numbers("-6000 and 999.9 or 1000") == ["-6000 and ", 9999, " or 1000"]  # no tokens: text
 
@@ -36,6 +36,25 @@ def test_a_caption_number_is_the_commands_number_tokens(tok):
     assert [t - base for t in ids if t >= base] == cmd[1:3]  # the caption's 62.5 is the command's 62.5
     text = [t for t in ids if t < base]
     assert tok.decode(text) == "Climb to  m" + COMMAND_TOKEN
+
+
+def test_zone_names_are_the_reroutes_zone_token_and_other_names_stay_text(tok):
+    got = split_numbers("into NFZ-24; NFZ-7. NFZ-100 xNFZ-3 NFZ-0 NFZ-5.5")
+    assert got == ["into NFZ-", Zone(24), "; NFZ-", Zone(7), ". NFZ-100 xNFZ-3 NFZ-0 NFZ-5.5"]
+    (ids,) = encode_prompts(tok, ["Reroute around no-fly zone NFZ-24 to (66, 97, -18)"])
+    cmd = codec.encode(c.Reroute(zone="NFZ-24", x=66, y=97, z=-18))
+    assert [t - len(tok) for t in ids if t >= len(tok)] == cmd[1:-1]  # zone and numbers: the command's tokens
+
+
+def test_copy_maps_send_number_tokens_to_themselves_and_high_pairs_to_the_next(tok):
+    base = len(tok)
+    copy, inc = dict(lean.copy_map(lean.COPY, base)), dict(lean.copy_map(lean.INCREMENT, base))
+    (ids,) = encode_prompts(tok, ["A building 52 m tall stands 24.9 m ahead"])
+    numbers = [t for t in ids if t >= base]
+    assert [copy[t] for t in numbers] == codec.number_tokens(520) + codec.number_tokens(249)
+    assert inc[numbers[0]] == codec.number_tokens(620)[0]  # 52 m + 10 m: "05" -> "06", the low pair copied
+    assert all(a >= base for a in copy) and set(copy.values()) <= set(range(codec.VOCAB_SIZE))
+    assert codec.vocabulary()[inc[base + codec.vocabulary().index("99") - 1]] == "99"
 
 
 def test_targets_pad_every_command_to_the_slots():

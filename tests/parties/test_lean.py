@@ -39,6 +39,10 @@ def tiny(seed: int = 0, **kw) -> LeanCommandModel:
     return m.double().eval()
 
 
+COPY_MAPS = (tuple((20 + t, t) for t in range(12)), tuple((28 + t, t + 1) for t in range(11)))
+"""Two copy heads for tiny(): prompt ids 20..31 written as outputs 0..11, and 28..38 as the next output."""
+
+
 def padded_prompts(lengths: list[int], vocab: int, seed: int) -> tuple[torch.Tensor, list[int]]:
     g = torch.Generator().manual_seed(seed)
     return torch.randint(0, vocab, (len(lengths), max(lengths)), generator=g), lengths
@@ -104,13 +108,43 @@ def logit_error(m: LeanCommandModel, lengths: list[int], seed: int) -> tuple[flo
     return err, top
 
 
-def test_secure_logits_match_the_float_mirror():
-    err, top = logit_error(tiny(2), [7, 4, 1], 2)
+@pytest.mark.parametrize("copy_maps", [(), COPY_MAPS], ids=["no-copy", "copy-heads"])
+def test_secure_logits_match_the_float_mirror(copy_maps):
+    err, top = logit_error(tiny(2, copy_maps=copy_maps, copy_dim=8), [7, 4, 1], 2)
     assert err <= LOGIT_REL_BOUND * top
 
 
-def test_secure_tokens_equal_plaintext_argmax_and_rounds_do_not_depend_on_the_prompt():
-    m = tiny(3)
+def test_copy_heads_write_the_pointed_at_token_through_their_map():
+    """With constant queries and keys every real prompt position scores copy_dim in every head, so the copy logits
+    are copy_dim times the count of each output id over the mapped prompt tokens, and padding adds nothing."""
+    m = tiny(7, copy_maps=COPY_MAPS, copy_dim=8)
+    ids, lengths = padded_prompts([6], m.cfg.vocab_size, 7)
+    ids = torch.cat([torch.full((1, 3), 30), ids], dim=1)  # three padding positions holding a mapped token
+    ids[0, 5], ids[0, 7] = 25, 30  # head 0 maps 25 -> 5 and 30 -> 10; head 1 maps 30 -> 3
+    with torch.no_grad():
+        for lin in (m.copy_q, m.copy_k):
+            lin.weight.zero_()
+            lin.bias.fill_(1.0)
+        got = m(ids, lengths) - m.head(m.scale_f * _slot_out(m, ids, lengths))
+    want = torch.zeros(m.cfg.n_out, dtype=torch.float64)
+    for tok in ids[0, 3:].tolist():
+        for head in COPY_MAPS:
+            want[[b for a, b in head if a == tok]] += m.cfg.copy_dim
+    assert want[10] >= 8 and want[3] >= 8  # the planted tokens are counted
+    assert torch.allclose(got[0], want.expand_as(got[0]))
+
+
+def _slot_out(m: LeanCommandModel, ids: torch.Tensor, lengths: list[int]) -> torch.Tensor:
+    positions, mask, inv_len = layout(lengths, ids.shape[1], m.cfg.n_slots)
+    x = m.embed(ids, positions)
+    for i, blk in enumerate(m.blocks):
+        x = blk(x, mask, inv_len, m.cfg.n_slots if i == len(m.blocks) - 1 else None)
+    return x
+
+
+@pytest.mark.parametrize("copy_maps", [(), COPY_MAPS], ids=["no-copy", "copy-heads"])
+def test_secure_tokens_equal_plaintext_argmax_and_rounds_do_not_depend_on_the_prompt(copy_maps):
+    m = tiny(3, copy_maps=copy_maps, copy_dim=8)
     ids, lengths = padded_prompts([6, 6], m.cfg.vocab_size, 3)
     other, _ = padded_prompts([6, 6], m.cfg.vocab_size, 33)
     want = plain_logits(m, ids, lengths).argmax(-1)
@@ -127,12 +161,13 @@ def test_secure_tokens_equal_plaintext_argmax_and_rounds_do_not_depend_on_the_pr
     print(f"rounds for {m.cfg.n_layer} blocks: {rounds}")
 
 
-def test_share_model_splits_a_lean_directory_and_the_parties_rebuild_it(tmp_path):
+@pytest.mark.parametrize("copy_maps", [(), COPY_MAPS], ids=["no-copy", "copy-heads"])
+def test_share_model_splits_a_lean_directory_and_the_parties_rebuild_it(tmp_path, copy_maps):
     from parties import lean_model
     from parties.weights import load_party_shares, read_manifest, share_model
     from protocol.mpc.ring import encode
 
-    m = tiny(4).float()
+    m = tiny(4, copy_maps=copy_maps, copy_dim=8).float()
     lean_model.save(m, tmp_path / "model")
     manifest = share_model(tmp_path / "model", tmp_path / "shares")
     assert manifest.config.is_lean and read_manifest(tmp_path / "shares").config.lean_config() == m.cfg

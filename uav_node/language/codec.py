@@ -52,7 +52,8 @@ from uav_node.language.commands import CommandParseError
 
 __all__ = [
     "END_ID", "MAX_COMMAND_TOKENS", "MAX_COMMAND_TOKENS_REQUIRED", "PAD_ID", "TOKENS_PER_KIND", "VOCAB_SIZE",
-    "CommandParseError", "decode", "decode_text", "encode", "number_tokens", "vocabulary",
+    "CommandParseError", "decode", "decode_text", "encode", "number_token_ids", "number_tokens", "vocabulary",
+    "zone_token",
 ]
 
 _SCALE = 10 ** c.DECIMALS  # numbers are integers of this many parts of a unit (tenths)
@@ -301,6 +302,17 @@ def number_tokens(tenths: int) -> list[int] | None:
     if high >= len(table):
         return None
     return [table[high], _PAIRS[low]]
+
+
+def zone_token(k: int) -> int | None:
+    """The token of zone NFZ-k as a Reroute writes it, or None when k names no zone. The command model's prompt
+    writes a caption's zone names this way too (command_model.prompt_numbers)."""
+    return _PAIRS[k] if k in _ZONES else None
+
+
+def number_token_ids() -> tuple[range, range]:
+    """The digit pairs and the negative high parts, the two ranges of number tokens (a zone is a digit pair)."""
+    return _PAIRS, _NEG_HIGH
 
 
 def _show(tok: int) -> str:
