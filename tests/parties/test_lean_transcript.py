@@ -73,12 +73,14 @@ def _transcript(model, weights, ids: list[int]):
     return views, [r[0] for r in results], results[0][1]
 
 
-def test_two_prompts_of_one_length_give_every_party_the_same_transcript():
-    """Any lean model: the transcript depends on the prompt's length only, whatever the tokens say."""
+@pytest.mark.parametrize("copy_maps", [(), (tuple((30 + t, t) for t in range(20)),)], ids=["no-copy", "copy-head"])
+def test_two_prompts_of_one_length_give_every_party_the_same_transcript(copy_maps):
+    """Any lean model: the transcript depends on the prompt's length only, whatever the tokens say (a copy head
+    included: the prompt ids it maps are secret, its map is public)."""
     from parties import lean_model
 
     cfg = lean_model.LeanConfig(vocab_size=50, n_positions=40, n_layer=2, n_embd=32, n_head=2, n_inner=64,
-                                n_slots=6, n_out=20)
+                                n_slots=6, n_out=20, copy_maps=copy_maps, copy_dim=8)
     torch.manual_seed(1)
     model = lean_model.LeanCommandModel(cfg)
     with torch.no_grad():  # wide weights, the prompt's embeddings dominant: the output follows the prompt
