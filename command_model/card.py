@@ -256,6 +256,7 @@ def _lean_model_lines(config: dict, n_params: int, size_mb: float, files: list[s
         f"{config['n_positions']} positions; no LayerNorm (a scale folded into the next linear map), attention "
         "weights ReLU(q k^T / sqrt(d)) divided by the public number of visible keys, ReLU MLP; "
         f"{n_params / 1e6:.2f} M parameters; {size_mb:.1f} MB on disk with the tokenizer.",
+        *_copy_lines(config),
         f"- Output: {config['n_slots']} slots after the prompt, each the argmax over the command encoding's "
         f"{config['n_out']} tokens; the UAV cuts them at the end token and renders the sentence "
         "(`uav_node.language.codec.decode_text`). Every request runs the same pass: the parties learn nothing "
@@ -268,6 +269,16 @@ def _lean_model_lines(config: dict, n_params: int, size_mb: float, files: list[s
         f"- Files: {', '.join(f'`{f}`' for f in files)}. `training.json` is the training run's record "
         "(configuration, validation history, machine).",
     ]
+
+
+def _copy_lines(config: dict) -> list[str]:
+    maps = config.get("copy_maps") or []
+    if not maps:
+        return []
+    return [f"- {len(maps)} copy heads ({config['copy_dim']} wide): each slot also scores every prompt position, "
+            "ReLU(q k^T), and adds the scores to the logits of the position's token through a public map (a number "
+            "or zone token to itself, or a high digit pair to the next one), so a slot points at the caption's "
+            "number rather than writing it."]
 
 
 def write_history(history_dir: Path, model_dir: Path, train_command: str, previous_jsons: list[Path]) -> Path:

@@ -8,12 +8,21 @@ from __future__ import annotations
 
 import torch
 
-from parties.lean_model import PROMPT_BPE, PROMPT_NUMBERS, LeanCommandModel, LeanConfig, is_lean_dir, load, save
+from parties.lean_model import (
+    PROMPT_BPE,
+    PROMPT_NUMBER_ROLES,
+    PROMPT_NUMBERS,
+    LeanCommandModel,
+    LeanConfig,
+    is_lean_dir,
+    load,
+    save,
+)
 from uav_node.language import codec, commands
 
-__all__ = ["COPY", "INCREMENT", "PROMPT_BPE", "PROMPT_NUMBERS", "LeanCommandModel", "LeanConfig", "config_for",
-           "copy_map", "decode_texts",
-           "is_lean_dir", "left_pad", "load", "prompt_ids", "save", "targets"]
+__all__ = ["COPY", "INCREMENT", "PROMPT_BPE", "PROMPT_NUMBERS", "PROMPT_NUMBER_ROLES", "LeanCommandModel",
+           "LeanConfig", "config_for", "copy_map", "decode_texts", "is_lean_dir", "left_pad", "load", "prompt_ids",
+           "save", "targets"]
 
 
 def config_for(vocab_size: int, n_positions: int, **shape: int) -> LeanConfig:
@@ -30,12 +39,13 @@ next one (a climb's altitude is the caption's whole-metre building height + 10 m
 plus one; uav_node.language.expert.CLIMB_MARGIN_M)."""
 
 
-def copy_map(kind: str, base: int) -> tuple[tuple[int, int], ...]:
+def copy_map(kind: str, base: int, roles: bool = False) -> tuple[tuple[int, int], ...]:
     """The (prompt id, output id) pairs of a copy head for prompts whose number tokens start at `base`
-    (command_model.prompt_numbers)."""
+    (command_model.prompt_numbers); with `roles`, low parts have ids of their own from base + codec.VOCAB_SIZE."""
     pairs, neg_high = codec.number_token_ids()
     if kind == COPY:
-        return tuple((base + t, t) for t in (*pairs, *neg_high))
+        lows = tuple((base + codec.VOCAB_SIZE + t, t) for t in pairs) if roles else ()
+        return tuple((base + t, t) for t in (*pairs, *neg_high)) + lows
     if kind == INCREMENT:
         return tuple((base + t, t + 1) for t in pairs[:-1])
     raise ValueError(f"unknown copy head {kind!r}: one of {COPY_KINDS}")
@@ -80,8 +90,8 @@ def prompt_ids(cfg: LeanConfig, tokenizer, captions: list[str]) -> list[list[int
     from command_model.prompt_numbers import encode_prompts
     from command_model.tokenizer import COMMAND_TOKEN
 
-    if cfg.prompt == PROMPT_NUMBERS:
-        prompts = encode_prompts(tokenizer, captions)
+    if cfg.prompt in (PROMPT_NUMBERS, PROMPT_NUMBER_ROLES):
+        prompts = encode_prompts(tokenizer, captions, roles=cfg.prompt == PROMPT_NUMBER_ROLES)
     elif cfg.prompt == PROMPT_BPE:
         prompts = tokenizer([c + COMMAND_TOKEN for c in captions], add_special_tokens=False)["input_ids"]
     else:

@@ -70,7 +70,7 @@ def extend_for_numbers(model: lean.LeanCommandModel, tok) -> lean.LeanCommandMod
     a digit pair starts as the mean of its two digits' embeddings, a negative high part also with the minus sign's,
     the other tokens (never in a prompt) at zero."""
     base = len(tok)
-    if model.cfg.prompt == lean.PROMPT_NUMBERS:
+    if model.cfg.prompt in (lean.PROMPT_NUMBERS, lean.PROMPT_NUMBER_ROLES):
         return model
     cfg = dataclasses.replace(model.cfg, vocab_size=base + codec.VOCAB_SIZE, prompt=lean.PROMPT_NUMBERS)
     out = lean.LeanCommandModel(cfg)
@@ -88,12 +88,42 @@ def extend_for_numbers(model: lean.LeanCommandModel, tok) -> lean.LeanCommandMod
     return out
 
 
+_NUMBER_PROMPTS = (lean.PROMPT_NUMBERS, lean.PROMPT_NUMBER_ROLES)
+
+
+def extend_for_number_roles(model: lean.LeanCommandModel, tok) -> lean.LeanCommandModel:
+    """A PROMPT_NUMBERS model with its numbers' low parts given ids of their own (PROMPT_NUMBER_ROLES): each starts
+    as the shared id's embedding, so the model computes what it did until training separates the roles. Copy heads
+    are carried over by kind (their maps rebuilt for the new ids)."""
+    if model.cfg.prompt == lean.PROMPT_NUMBER_ROLES:
+        return model
+    if model.cfg.prompt != lean.PROMPT_NUMBERS:
+        raise ValueError(f"a {lean.PROMPT_NUMBERS} model is needed, this one reads {model.cfg.prompt}")
+    base, width = len(tok), codec.VOCAB_SIZE
+    kinds = []
+    for m in model.cfg.copy_maps:
+        kind = next((k for k in lean.COPY_KINDS if m == lean.copy_map(k, base)), None)
+        if kind is None:
+            raise ValueError("a copy head whose map is not one of " + ", ".join(lean.COPY_KINDS))
+        kinds.append(kind)
+    maps = tuple(lean.copy_map(k, base, roles=True) for k in kinds)
+    cfg = dataclasses.replace(model.cfg, vocab_size=base + 2 * width, prompt=lean.PROMPT_NUMBER_ROLES, copy_maps=maps)
+    out = lean.LeanCommandModel(cfg)
+    out.load_state_dict({k: v for k, v in model.state_dict().items() if k != "wte.weight"}, strict=False)
+    with torch.no_grad():
+        old = model.wte.weight
+        out.wte.weight[:base + width] = old
+        out.wte.weight[base + width:] = old[base:base + width]
+    return out
+
+
 def with_copy_heads(model: lean.LeanCommandModel, kinds: list[str], copy_dim: int,
                     tok) -> lean.LeanCommandModel:
-    """The model with new copy heads (parties.lean_model), its other weights kept; needs the numbers prompt."""
-    if model.cfg.prompt != lean.PROMPT_NUMBERS:
-        raise ValueError("copy heads read number tokens: the model needs the prompt format " + lean.PROMPT_NUMBERS)
-    maps = tuple(lean.copy_map(k, len(tok)) for k in kinds)
+    """The model with new copy heads (parties.lean_model), its other weights kept; needs a numbers prompt."""
+    if model.cfg.prompt not in _NUMBER_PROMPTS:
+        raise ValueError(f"copy heads read number tokens: the model's prompt must be one of {_NUMBER_PROMPTS}")
+    roles = model.cfg.prompt == lean.PROMPT_NUMBER_ROLES
+    maps = tuple(lean.copy_map(k, len(tok), roles=roles) for k in kinds)
     cfg = dataclasses.replace(model.cfg, copy_maps=maps, copy_dim=copy_dim)
     out = lean.LeanCommandModel(cfg)
     missing, unexpected = out.load_state_dict(model.state_dict(), strict=False)
@@ -208,8 +238,10 @@ def train(cfg: LeanTrainConfig) -> dict:
     warm = lean.is_lean_dir(Path(cfg.init_from))
     model = lean.load(Path(cfg.init_from)).train() if warm else \
         from_gpt2(Path(cfg.init_from), None, pad_id, attention=cfg.attention, mlp=cfg.mlp)
-    if cfg.prompt == lean.PROMPT_NUMBERS:
+    if cfg.prompt in _NUMBER_PROMPTS:
         model = extend_for_numbers(model, tok)
+    if cfg.prompt == lean.PROMPT_NUMBER_ROLES:
+        model = extend_for_number_roles(model, tok)
     new_copy = bool(cfg.copy_heads) and not model.cfg.n_copy
     if new_copy:
         model = with_copy_heads(model, cfg.copy_heads, cfg.copy_dim, tok).train()

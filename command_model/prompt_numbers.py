@@ -68,9 +68,11 @@ def split_numbers(text: str) -> list[str | int]:
     return out
 
 
-def encode_prompts(tokenizer, captions: list[str]) -> list[list[int]]:
-    """Each caption's prompt ids (caption, then COMMAND_TOKEN); the tokenizer runs once over all text pieces."""
+def encode_prompts(tokenizer, captions: list[str], roles: bool = False) -> list[list[int]]:
+    """Each caption's prompt ids (caption, then COMMAND_TOKEN); the tokenizer runs once over all text pieces. With
+    `roles` (parties.lean_model.PROMPT_NUMBER_ROLES) a number's low part `t` is `base + codec.VOCAB_SIZE + t`."""
     base = len(tokenizer)
+    low = base + codec.VOCAB_SIZE if roles else base
     pieces = [split_numbers(c) + [COMMAND_TOKEN] for c in captions]
     texts = [p for row in pieces for p in row if isinstance(p, str)]
     ids = iter(tokenizer(texts, add_special_tokens=False)["input_ids"]) if texts else iter(())
@@ -83,11 +85,12 @@ def encode_prompts(tokenizer, captions: list[str]) -> list[list[int]]:
             elif isinstance(p, Zone):
                 prompt.append(base + codec.zone_token(int(p)))
             else:
-                prompt += [base + t for t in codec.number_tokens(p)]
+                high, low_part = codec.number_tokens(p)
+                prompt += [base + high, low + low_part]
         out.append(prompt)
     return out
 
 
-def vocab_size(tokenizer) -> int:
-    """The prompt vocabulary: the BPE's and the command encoding's tokens."""
-    return len(tokenizer) + codec.VOCAB_SIZE
+def vocab_size(tokenizer, roles: bool = False) -> int:
+    """The prompt vocabulary: the BPE's and the command encoding's tokens (twice with `roles`)."""
+    return len(tokenizer) + codec.VOCAB_SIZE * (2 if roles else 1)

@@ -41,7 +41,8 @@ from parties.mpc_aware import gelu_accurate, softmax_secure
 MODEL_TYPE = "privswarm-lean"
 PROMPT_BPE = "bpe"
 PROMPT_NUMBERS = "bpe+numbers"
-PROMPTS = (PROMPT_BPE, PROMPT_NUMBERS)
+PROMPT_NUMBER_ROLES = "bpe+number-roles"
+PROMPTS = (PROMPT_BPE, PROMPT_NUMBERS, PROMPT_NUMBER_ROLES)
 ATTENTIONS = ("relu", "softmax")
 MLPS = ("relu", "gelu")
 """config.json's model_type for this family (a Hugging Face GPT-2 directory says "gpt2")."""
@@ -73,7 +74,10 @@ class LeanConfig:
     """"relu" (10 rounds) or "gelu": the engine's `accurate` GELU (10 rounds, more bytes)."""
     prompt: str = PROMPT_BPE
     """How a caption becomes prompt ids (command_model.lean.prompt_ids): PROMPT_BPE, the BPE tokenizer alone, or
-    PROMPT_NUMBERS, its numbers as command-encoding tokens (command_model.prompt_numbers). The parties do not read
+    PROMPT_NUMBERS, its numbers as command-encoding tokens (command_model.prompt_numbers), or PROMPT_NUMBER_ROLES,
+    the same with a number's low part as ids of their own (a digit pair means tens as a high part, tenths as a low
+    one: "01 30" is 13.0, "30 01" 300.1; one id for both roles left the trunk to tell them apart from their
+    neighbours, and its threshold rules, such as battery < 15 %, were the ones it got wrong). The parties do not read
     it: to them the prompt is a one-hot over vocab_size."""
     copy_maps: tuple[tuple[tuple[int, int], ...], ...] = ()
     """One public map per copy head, as (prompt id, output id) pairs; () for a model without copy heads."""

@@ -46,6 +46,38 @@ def test_zone_names_are_the_reroutes_zone_token_and_other_names_stay_text(tok):
     assert [t - len(tok) for t in ids if t >= len(tok)] == cmd[1:-1]  # zone and numbers: the command's tokens
 
 
+def test_number_roles_give_a_low_part_its_own_id_and_the_extension_keeps_the_function(tok):
+    from command_model.lean_train import extend_for_number_roles, with_copy_heads
+
+    base, width = len(tok), codec.VOCAB_SIZE
+    (shared,) = encode_prompts(tok, ["battery 13, ceiling 30.1"])
+    (roles,) = encode_prompts(tok, ["battery 13, ceiling 30.1"], roles=True)
+    assert [t - base for t in shared if t >= base] == codec.number_tokens(130) + codec.number_tokens(301)
+    high_13, low_13 = codec.number_tokens(130)
+    assert [t for t in roles if t >= base][:2] == [base + high_13, base + width + low_13]
+    cfg = lean.config_for(base + width, 64, n_layer=1, n_embd=16, n_head=2, n_inner=32, prompt=lean.PROMPT_NUMBERS)
+    torch.manual_seed(0)
+    m = with_copy_heads(lean.LeanCommandModel(cfg), [lean.COPY, lean.INCREMENT], 8, tok)
+    with torch.no_grad():
+        m.copy_q.weight.normal_(0.0, 0.5)  # a live copy head, so that its map matters
+        m.copy_q.weight[8:] = 0.0  # the increment head off: its new map leaves out the low parts on purpose
+        m.copy_k.weight.normal_(0.0, 0.5)
+    ext = extend_for_number_roles(m, tok)
+    assert ext.cfg.prompt == lean.PROMPT_NUMBER_ROLES and ext.cfg.vocab_size == base + 2 * width
+    assert dict(ext.cfg.copy_maps[0])[base + width + low_13] == low_13  # a low part copies itself
+    assert base + width + low_13 not in dict(ext.cfg.copy_maps[1])  # only a high part is incremented
+    captions = ["A building 52 m tall stands 24.9 m ahead", "Battery is at 13.5%. Heading 270 degrees."]
+    a, la = lean.left_pad(lean.prompt_ids(m.cfg, tok, captions), tok.pad_token_id)
+    b, lb = lean.left_pad(lean.prompt_ids(ext.cfg, tok, captions), tok.pad_token_id)
+    with torch.no_grad():
+        want, got = m(a, la), ext(b, lb)
+    assert la == lb and not torch.equal(a, b)
+    assert torch.allclose(got, want, atol=1e-5)
+    with torch.no_grad():
+        m.copy_q.weight.zero_()
+        assert (want - m(a, la)).abs().max() > 0.1  # the copy head's share of the logits, which the roles kept
+
+
 def test_copy_maps_send_number_tokens_to_themselves_and_high_pairs_to_the_next(tok):
     base = len(tok)
     copy, inc = dict(lean.copy_map(lean.COPY, base)), dict(lean.copy_map(lean.INCREMENT, base))
