@@ -63,6 +63,10 @@ class LeanTrainConfig:
     copy_dim: int = 32
     copy_lr_scale: float = 5.0
     """The copy heads' learning rate relative to lr when they are new (the trunk is already trained)."""
+    kind_weight: float = 1.0
+    """The first slot's (the command's kind) weight in the loss, the others' being 1: the kind follows from the
+    expert's threshold rules and priorities (battery < 15 %, height + 10 m <= ceiling, ...) and is what a
+    converted model gets wrong most, while the slots after the end token are easy."""
 
 
 def extend_for_numbers(model: lean.LeanCommandModel, tok) -> lean.LeanCommandModel:
@@ -209,6 +213,14 @@ def _batches(n: int, batch: int, lengths: list[int], rng: random.Random) -> list
     return out
 
 
+def slot_loss(logits: torch.Tensor, y: torch.Tensor, kind_weight: float = 1.0) -> torch.Tensor:
+    """Cross-entropy per slot (B, n_slots), the first slot weighted by kind_weight, as one weighted mean."""
+    per = nn.functional.cross_entropy(logits.flatten(0, 1), y.flatten(), reduction="none").view_as(y)
+    weights = torch.ones(y.shape[1], dtype=per.dtype)
+    weights[0] = kind_weight
+    return (per * weights).sum() / (weights.sum() * y.shape[0])
+
+
 @torch.no_grad()
 def exact_match(model: lean.LeanCommandModel, prompts: list[list[int]], targets: list[list[int]], pad_id: int,
                 batch: int = 64) -> tuple[float, float]:
@@ -298,7 +310,7 @@ def train(cfg: LeanTrainConfig) -> dict:
             ids, lens = left_pad([prompts[i] for i in idx], pad_id)
             y = torch.tensor([ys[i] for i in idx])
             logits = model(ids, lens)
-            loss = nn.functional.cross_entropy(logits.flatten(0, 1), y.flatten())
+            loss = slot_loss(logits, y, cfg.kind_weight)
             if not torch.isfinite(loss):
                 raise RuntimeError(f"non-finite loss at step {step}")
             opt.zero_grad(set_to_none=True)
