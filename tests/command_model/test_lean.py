@@ -125,3 +125,15 @@ def test_the_uav_builds_the_prompt_the_model_was_trained_on(tmp_path, tok):
     assert len(ids) == cfg.n_positions - cfg.n_slots
     result = src.command(caption)
     assert result.generated_tokens == cfg.n_slots  # every slot, whatever the command
+
+
+def test_the_kind_weight_scales_the_first_slots_share_of_the_loss():
+    from command_model.lean_train import slot_loss
+
+    g = torch.Generator().manual_seed(3)
+    logits = torch.randn(4, codec.MAX_COMMAND_TOKENS, codec.VOCAB_SIZE, generator=g)
+    y = torch.randint(0, codec.VOCAB_SIZE, (4, codec.MAX_COMMAND_TOKENS), generator=g)
+    per = torch.nn.functional.cross_entropy(logits.flatten(0, 1), y.flatten(), reduction="none").view_as(y)
+    assert torch.allclose(slot_loss(logits, y), per.mean())
+    n = codec.MAX_COMMAND_TOKENS
+    assert torch.allclose(slot_loss(logits, y, 4.0), (4 * per[:, 0].sum() + per[:, 1:].sum()) / (4 * (n + 3)))
