@@ -7,6 +7,10 @@ user's cache (`$PRIVSWARM_NATIVE_DIR`, else `$XDG_CACHE_HOME/privswarm/native`, 
 named by the source's hash, and atomically renamed into place, so the three party processes of one host may
 build it at the same time. Without a compiler (a slim container) or with `PRIVSWARM_NATIVE=0`, `ring_gemm` is None
 and the callers keep torch's kernels: the results are the same, only slower.
+
+An image without a compiler carries a build made beforehand: `python -m protocol.mpc.native --out FILE` builds
+with PORTABLE_CFLAGS (no -march=native: the image may run on another CPU than the one that built it), and
+`PRIVSWARM_NATIVE_LIB=FILE` makes `library()` load that file instead of building (the Dockerfile does both).
 """
 
 from __future__ import annotations
@@ -28,6 +32,8 @@ log = logging.getLogger("privswarm.native")
 
 SOURCE = Path(__file__).with_name("native") / "ring_gemm.c"
 CFLAGS = ("-O3", "-march=native", "-shared", "-fPIC", "-std=c99")
+PORTABLE_CFLAGS = tuple(f for f in CFLAGS if not f.startswith("-march"))
+"""For a build that runs on any CPU of the machine's architecture (an image's, built on another host)."""
 _lib: ctypes.CDLL | None = None
 _tried = False
 
@@ -80,8 +86,20 @@ def _build() -> Path | None:
     return target
 
 
+def build_portable(out: Path) -> Path:
+    """Build the kernels into `out` with PORTABLE_CFLAGS (for `PRIVSWARM_NATIVE_LIB`); errors propagate."""
+    compiler = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
+    if compiler is None:
+        raise RuntimeError("no C compiler (cc or gcc) on PATH")
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    subprocess.run([compiler, *PORTABLE_CFLAGS, "-o", str(out), str(SOURCE)], check=True, timeout=120)
+    return out
+
+
 def library() -> ctypes.CDLL | None:
-    """The loaded kernels, built on first call; None if disabled or not buildable here."""
+    """The loaded kernels: `PRIVSWARM_NATIVE_LIB`'s build, else built on first call; None if disabled or not
+    buildable here."""
     global _lib, _tried
     if _tried:
         return _lib
@@ -89,7 +107,8 @@ def library() -> ctypes.CDLL | None:
     if os.environ.get("PRIVSWARM_NATIVE", "1") == "0":
         return None
     try:  # any failure (no home, a read-only or noexec cache, a broken build) leaves torch's kernels
-        path = _build()
+        prebuilt = os.environ.get("PRIVSWARM_NATIVE_LIB")
+        path = Path(prebuilt) if prebuilt else _build()
         if path is None:
             return None
         lib = ctypes.CDLL(str(path))
@@ -119,3 +138,11 @@ def ring_gemm(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor | None:
     out = torch.empty((a2.shape[0], n), dtype=torch.int64)
     lib.ring_gemm(a2.data_ptr(), b2.data_ptr(), out.data_ptr(), a2.shape[0], k, n)
     return out.reshape(*a.shape[:-1], n)
+
+
+if __name__ == "__main__":
+    import argparse
+
+    parser = argparse.ArgumentParser(description="Build the native ring kernels for PRIVSWARM_NATIVE_LIB.")
+    parser.add_argument("--out", type=Path, required=True, help="the shared library to write")
+    print(build_portable(parser.parse_args().out))

@@ -75,3 +75,18 @@ def test_a_strided_weight_is_made_contiguous_once_and_its_product_is_exact(gen):
     assert cache.nbytes == 2 * 8 * 48 * 16
     x = AShare(party, random_int64((3, 16), gen), random_int64((3, 16), gen))
     assert torch.equal(arith.additive_matmul(x, again), x.a @ (head.a + head.b).T + x.b @ head.a.T)
+
+
+def test_a_portable_build_is_loaded_without_a_compiler(tmp_path):
+    """The image's way (Dockerfile): built beforehand without -march=native, loaded through PRIVSWARM_NATIVE_LIB
+    by a process that has no compiler on its PATH and builds nothing."""
+    lib = native.build_portable(tmp_path / "lib" / "ring_gemm.so")
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    code = ("from protocol.mpc import native; import torch; "
+            "a = torch.randint(-2**62, 2**62, (5, 7)); b = torch.randint(-2**62, 2**62, (7, 3)); "
+            "assert native.library() is not None; assert torch.equal(native.ring_gemm(a, b), a @ b); print('ok')")
+    env = dict(os.environ, PRIVSWARM_NATIVE_LIB=str(lib), PRIVSWARM_NATIVE_DIR=str(cache), PATH="/nonexistent")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
+    assert list(cache.iterdir()) == []  # loaded, not built
