@@ -78,12 +78,9 @@ def names_host(cert: x509.Certificate, host: str) -> bool:
 
 def check_own_identity(report: CheckReport, key_dir: Path, role: str, own_host: str | None) -> bool:
     try:
-        keys = load_deployment(key_dir)
+        keys = load_deployment(key_dir, role=role)  # its own entry only: a node holds no other role's files
     except PkiError as exc:
         report.bad(f"key directory: {exc}")
-        return False
-    if role not in keys.roles:
-        report.bad(f"key directory {key_dir} has no keys for {role} (roles: {', '.join(keys.roles)})")
         return False
     try:
         verify_role_certificate(keys.ca_cert.read_bytes(), keys.cert_path(role).read_bytes(), role)

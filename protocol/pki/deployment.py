@@ -507,12 +507,15 @@ def _deployment_keys(directory: Path, deployment_id: str, roles: Iterable[str]) 
     )
 
 
-def load_deployment(directory: Path, *, verify: bool = False) -> DeploymentKeys:
+def load_deployment(directory: Path, *, verify: bool = False, role: str | None = None) -> DeploymentKeys:
     """The paths of the deployment under `directory`, checking that its files are all there.
 
     Checks that ``ca.pem`` is the CA recorded in ``deployment.json`` (SHA-256 fingerprint). With
     `verify`, also checks every role certificate with `verify_role_certificate`. ``ca-key.pem`` is
-    optional (``DeploymentKeys.ca_key`` is None without it).
+    optional (``DeploymentKeys.ca_key`` is None without it).  With `role`, only that role's files are
+    required (and verified): a node given only its own entry (``ca.pem``, ``deployment.json`` and
+    ``<role>/``, as each container of the compose deployment is) loads it; the other roles' paths are
+    still listed, from the manifest, but need not exist.
     """
     directory = Path(directory)
     manifest_path = directory / MANIFEST_FILE
@@ -535,7 +538,10 @@ def load_deployment(directory: Path, *, verify: bool = False) -> DeploymentKeys:
         raise PkiError(f"{manifest_path}: party role(s) {', '.join(missing_parties)} missing from 'roles'")
 
     keys = _deployment_keys(directory, deployment_id, roles)
-    missing = [p for p in [keys.ca_cert] + [f for r in keys.roles.values() for f in (r.cert, r.key)] if not p.is_file()]
+    if role is not None and role not in keys.roles:
+        raise PkiError(f"role {role!r} is not part of deployment {deployment_id} (roles: {', '.join(roles)})")
+    needed = [keys.roles[role]] if role is not None else list(keys.roles.values())
+    missing = [p for p in [keys.ca_cert] + [f for r in needed for f in (r.cert, r.key)] if not p.is_file()]
     if missing:
         shown = ", ".join(str(p.relative_to(directory)) for p in missing[:8])
         more = f" and {len(missing) - 8} more" if len(missing) > 8 else ""
@@ -549,8 +555,8 @@ def load_deployment(directory: Path, *, verify: bool = False) -> DeploymentKeys:
             f"{_fingerprint(ca_cert)}, manifest says {fingerprint})"
         )
     if verify:
-        for role, files in keys.roles.items():
-            verify_role_certificate(ca_pem, files.cert.read_bytes(), role)
+        for files in needed:
+            verify_role_certificate(ca_pem, files.cert.read_bytes(), files.role)
     return keys
 
 

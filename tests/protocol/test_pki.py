@@ -646,3 +646,23 @@ def test_cli_keys_init_options_have_help() -> None:
     assert result.exit_code == 0
     for option in ("--uavs", "--host", "--overwrite"):
         assert option in result.output
+
+
+def test_a_node_given_only_its_own_entry_loads_it_and_nothing_else(deployment: pki.DeploymentKeys,
+                                                                    tmp_path: Path) -> None:
+    """A party's (or UAV's) host holds ca.pem, deployment.json and its own <role>/ only (docs/deployment.md)."""
+    own = tmp_path / "keys"
+    (own / "operator-station-1").mkdir(parents=True)
+    for name in ("ca.pem", "deployment.json"):
+        (own / name).write_bytes((deployment.directory / name).read_bytes())
+    for f in ("cert.pem", "key.pem"):
+        (own / "operator-station-1" / f).write_bytes((deployment.directory / "operator-station-1" / f).read_bytes())
+    keys = pki.load_deployment(own, verify=True, role="operator-station-1")
+    assert keys.key_path("operator-station-1").is_file() and keys.ca_key is None
+    assert keys.uav_roles == deployment.uav_roles  # the roles come from the public manifest
+    with pytest.raises(pki.PkiError, match="incomplete"):  # without a role, every role's files are required
+        pki.load_deployment(own)
+    with pytest.raises(pki.PkiError, match="incomplete: missing operator-station-0/cert.pem"):
+        pki.load_deployment(own, role="operator-station-0")
+    with pytest.raises(pki.PkiError, match="not part of deployment"):
+        pki.load_deployment(own, role="uav-99")
