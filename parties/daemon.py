@@ -189,7 +189,7 @@ class PartyDaemon:
         if self.config.uavs is not None:
             return list(self.config.uavs)
         if self.config.keys_dir is not None:
-            return list(load_deployment(self.config.keys_dir).uav_roles)
+            return list(load_deployment(self.config.keys_dir, role=self.role).uav_roles)
         return [uav_name(i) for i in range(16)]
 
     def start(self) -> None:
@@ -208,7 +208,7 @@ class PartyDaemon:
         if not cfg.insecure:
             if cfg.keys_dir is None:
                 raise ValueError("keys_dir is required unless --insecure is given")
-            keys = load_deployment(cfg.keys_dir)
+            keys = load_deployment(cfg.keys_dir, role=self.role)  # its own entry is all a party needs
             tls = zc.TlsFiles.single(keys.ca_cert, keys.cert_path(self.role), keys.key_path(self.role))
             acl = party_acl(cfg.deployment, self.index, self._uav_roles())
         # A send blocked on a peer that stopped reading (hung host, SIGSTOP) holds this party until
@@ -320,10 +320,26 @@ class PartyDaemon:
                 time.sleep(1.0)
 
     def stop(self) -> None:
+        """Stop serving (signal-safe): a batch in flight is given up within the transport's STOP_POLL_S (its
+        peers are told by the abort frame, its clients by an error), and the requests waiting here are refused."""
         self._stop.set()
         self._events.put(("stop", "", b""))
 
+    def _refuse_pending_on_stop(self) -> None:
+        """Tell every client with a request waiting here that this party is stopping, instead of letting it wait
+        for the party's liveliness token to go."""
+        reason = f"{self.role} is shutting down; ask again when it is back"
+        for rid, (header, _) in list(self._pending.items()):
+            log.warning(_kv(event="request_rejected", client=header.client, request=rid[:16], reason=reason))
+            try:
+                self._send_error(header.client, rid, reason)
+            except Exception:  # noqa: BLE001  best effort: the session may be going
+                pass
+        self._pending.clear()
+
     def close(self) -> None:
+        if self.session is not None:
+            self._refuse_pending_on_stop()
         self._links.close()
         self._close_network()
         log.info(_kv(event="stopped", role=self.role, served=self.served))
@@ -530,7 +546,7 @@ class PartyDaemon:
                 raise ProtocolError("scheduled a request this party does not hold")
             outputs, stats = run_party(self.session, self.config.deployment, session_id, self.index, _batch_program,
                                 entries, self.model, presence=self.presence, timeout_s=self.config.op_timeout_s,
-                                ready_timeout_s=self.config.op_timeout_s,
+                                ready_timeout_s=self.config.op_timeout_s, stop=self._stop,
                                 parameters=self.model.parameters() if self.model is not None else "")
         except Exception as exc:  # noqa: BLE001  every failure of the batch is reported to its clients
             # Engine errors never carry share values; anything else (a bug, an input the checks

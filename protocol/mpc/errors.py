@@ -47,3 +47,7 @@ class PeerLost(PeerTimeout):
         self.peer = peer
         self.label = label
         self.timeout_s = 0.0
+
+
+class Stopped(ProtocolError):
+    """This party was asked to stop (SIGTERM) during a session: it gives the session up and tells its peers."""

@@ -75,7 +75,7 @@ import time
 from collections.abc import Callable, Iterable
 from typing import Any
 
-from protocol.mpc.errors import PeerAborted, PeerLost, PeerTimeout, ProtocolError
+from protocol.mpc.errors import PeerAborted, PeerLost, PeerTimeout, ProtocolError, Stopped
 from protocol.mpc.transport import NUM_PARTIES
 from protocol.net.keys import KeySpace, check_chunk, party_role
 
@@ -87,6 +87,8 @@ within milliseconds of each other (CI log: 6 ms apart), so one that is just join
 fails at once, instead of waiting out its ready timeout for peers that have left the session."""
 ABORT_TAG = b"\x00abort\x00"
 """An abort frame: this tag, then the reason in UTF-8 (a valid frame starts with framing.MAGIC, b"PS")."""
+STOP_POLL_S = 0.1
+"""How often a transport with a `stop` event looks at it while it waits for a peer (a stop is seen this soon)."""
 MAX_ABORT_REASON = 400
 """Characters of an abort's reason kept, sent or received (an error message, not data)."""
 _UNPRINTABLE = re.compile(r"[^\x20-\x7e]")
@@ -227,7 +229,10 @@ class ZenohTransport:
         express: bool = False,
         ready_timeout_s: float = DEFAULT_READY_TIMEOUT_S,
         lost_grace_s: float = DEFAULT_LOST_GRACE_S,
+        stop: threading.Event | None = None,
     ) -> None:
+        """`stop`, once set, makes every wait for a peer raise `Stopped` within STOP_POLL_S: a party asked to stop
+        (SIGTERM) gives up its session at once, and run_party tells the peers by an abort frame."""
         import zenoh
 
         if party not in range(NUM_PARTIES):
@@ -240,6 +245,7 @@ class ZenohTransport:
             raise ValueError(f"invalid peers {self.peers} for party {party}")
         self.ready_timeout_s = ready_timeout_s
         self.lost_grace_s = lost_grace_s
+        self._stop = stop
         self._presence = presence
         self._lost: set[int] = set()
         self._ready: set[int] = set()
@@ -317,6 +323,7 @@ class ZenohTransport:
         deadline = time.monotonic() + timeout_s
         delay = 0.0005
         while not pub.matching_status.matching:
+            self._check_stop()
             if self._abort_seen is not None:
                 raise _peer_aborted(*self._abort_seen, "connect")
             if peer in self._lost:
@@ -329,11 +336,17 @@ class ZenohTransport:
             delay = min(delay * 2, 0.02)
         self._ready.add(peer)
 
+    def _check_stop(self) -> None:
+        if self._stop is not None and self._stop.is_set():
+            raise Stopped(f"party {self.party} is shutting down")
+
     # -- Transport interface ----------------------------------------------------
     def send(self, to: int, frame: bytes) -> None:
         self._queue(to)
         if self._closed:
             raise ProtocolError("transport closed")
+        if self._abort_seen is not None:  # a peer gave up and said why: that, not its leaving, is the cause
+            raise _peer_aborted(*self._abort_seen, "send")
         if to in self._lost:
             raise PeerLost(to, "send")
         if not frame or frame.startswith(ABORT_TAG):
@@ -344,16 +357,21 @@ class ZenohTransport:
     def recv(self, frm: int, timeout_s: float, label: str) -> bytes:
         q = self._queue(frm)
         deadline = time.monotonic() + timeout_s
+        lost_by: float | None = None
         while True:
             if self._closed:
                 raise ProtocolError("transport closed")
+            self._check_stop()
             lost = frm in self._lost
-            wait = max(deadline - time.monotonic(), 0.0)
-            if lost:  # frames the peer sent before leaving may still be in flight
-                wait = min(wait, self.lost_grace_s)
+            if lost and lost_by is None:  # frames the peer sent before leaving may still be in flight
+                lost_by = time.monotonic() + self.lost_grace_s
+            wait = max(min(deadline, lost_by if lost_by is not None else deadline) - time.monotonic(), 0.0)
+            sliced = self._stop is not None and wait > STOP_POLL_S  # wake to look at `stop` while waiting
             try:
-                item = q.get(timeout=wait)
+                item = q.get(timeout=STOP_POLL_S if sliced else wait)
             except queue.Empty:
+                if sliced:
+                    continue
                 if lost:
                     raise PeerLost(frm, label) from None
                 raise PeerTimeout(frm, label, timeout_s) from None

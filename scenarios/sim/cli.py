@@ -1,4 +1,5 @@
-"""`swarm-sim`: run a scenario's world and watch the swarm, one status line per UAV every simulated second.
+"""`swarm-sim`: run a scenario's world and watch the swarm, one status line per UAV every simulated second
+(or every `--status-every` seconds).  SIGTERM stops it with its report and exit status 0; SIGINT with 130.
 
 By default a scripted companion (`scenarios.sim.demo_flight`) flies the mission waypoints and lands
 the swarm at home; `--idle` leaves the UAVs on their pads for an external companion.
@@ -63,6 +64,8 @@ def run(
                                             "second.")] = 10.0,
     quiet: Annotated[bool, typer.Option("--quiet", help="No per-second status lines (the final report "
                                         "only).")] = False,
+    status_every: Annotated[float, typer.Option("--status-every", min=1.0, help="Simulated seconds between "
+                                                "status lines (a long run's log, e.g. docker compose logs).")] = 1.0,
     camera_listen: Annotated[str | None, typer.Option("--camera-listen", help="Render each UAV's forward camera "
                                                       "(RGB + segmentation, scenarios.sim.camera) and publish the "
                                                       "frames on Zenoh, listening on this tcp HOST:PORT for the "
@@ -134,7 +137,8 @@ def run(
             raise typer.Exit(code=2) from exc
         typer.echo(f"camera: {sim.n} forward cameras at {camera_hz:g} Hz, frames on tcp/{camera_listen}")
     fine_ticks = swarm is not None or camera is not None  # the camera renders one UAV per tick (camera_link)
-    status_every = round(1.0 / MAVLINK_SERVICE_S) if fine_ticks else 1
+    second = round(1.0 / MAVLINK_SERVICE_S) if fine_ticks else 1  # ticks per simulated second
+    seconds = 0
     ticks = 0
 
     def on_tick(s: SwarmSim) -> None:
@@ -145,12 +149,14 @@ def run(
             tracer.maybe_write(s)
         if camera is not None:
             camera.maybe_publish(s)
+        nonlocal seconds
         ticks += 1
-        if ticks % status_every:
+        if ticks % second:
             return
         if flight is not None:
             flight(s)
-        if quiet:
+        seconds += 1
+        if quiet or seconds % round(status_every):
             return
         typer.echo(f"t={s.time:7.1f} s")
         for state in s.states():
@@ -163,11 +169,15 @@ def run(
     # Explicit handlers: a process started with SIGINT ignored (e.g. from a background job, as CI may do)
     # would otherwise ignore Ctrl-C, and SIGTERM would kill it without the final report.
     signal.signal(signal.SIGINT, signal.default_int_handler)
-    signal.signal(signal.SIGTERM, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, _terminate)
+    terminated = False
     try:
         stats = sim.run(duration, realtime=realtime, on_tick=on_tick,
                         tick_s=MAVLINK_SERVICE_S if fine_ticks else 1.0)
-    except KeyboardInterrupt:  # Ctrl-C / SIGINT / SIGTERM: stop cleanly and still report
+    except _Terminated:  # SIGTERM (docker stop, a supervisor): the service was asked to stop; report, exit 0
+        terminated = True
+        typer.echo(f"stopped (SIGTERM) at t={sim.time:.1f} s; collisions {int(sim.collisions.sum())}")
+    except KeyboardInterrupt:  # Ctrl-C / SIGINT: stop cleanly and still report, exit 130
         typer.echo(f"interrupted at t={sim.time:.1f} s; collisions {int(sim.collisions.sum())}")
     finally:
         if tracer is not None:
@@ -190,8 +200,17 @@ def run(
             typer.echo(f"MAVLink uav-{v.drone.index}: accepted {c.accepted}, commands {c.commands}, rejected "
                        f"{c.rejected} (unsigned {c.unsigned}, bad signature {c.bad_signature}, replayed "
                        f"{c.replayed}, stale {c.stale_timestamp}, malformed {c.malformed}), unknown {c.unknown}")
-    if stats is None:
+    if stats is None and not terminated:
         raise typer.Exit(code=130)
+
+
+class _Terminated(Exception):
+    """SIGTERM, raised in the main thread at its next bytecode (as SIGINT's KeyboardInterrupt is)."""
+
+
+def _terminate(signum, frame) -> None:  # noqa: ARG001
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)  # once: a second SIGTERM must not break the clean-up
+    raise _Terminated()
 
 
 def _remove(directory: Path | None) -> None:
