@@ -26,7 +26,8 @@ the source's text with prompt / generated token counts, the parse result, the de
 refused with the guard's reason, continue, source_error, observation_error, mission_ended), the
 guard's plan and every MAVLink command's ACK, and `timings_ms` per stage (observe, caption, state,
 tokenize, share_wait / generate / decide, reconstruct_detokenize, parse, guard, mavlink_send,
-cycle).  The full field list is in docs/uav-node.md.  Text log: ``LOG_DIR/uav-<N>.log``.
+cycle).  The full field list is in docs/uav-node.md.  Text log: ``LOG_DIR/uav-<N>.log`` and stderr, with one
+line per cycle that names no caption or command (`uav_node.cycle_log`).
 
 SIGTERM / SIGINT stop the loop after the current stage (a secure call in flight is abandoned),
 apply `on_shutdown` (hold, by default, if airborne), write an ``end`` record and close the links.
@@ -40,6 +41,7 @@ import json
 import logging
 import math
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -52,6 +54,7 @@ from uav_node.camera_feed import CameraFeed, label_front_hit
 from uav_node.captioner import AHEAD_RAY, HIT_MATCH_M, ObservationError, TelemetryCaptioner, observation_state
 from uav_node.command_source import ExpertSource, LinkMonitor, PlaintextSource, SecureSource, SourceError
 from uav_node.config import NodeConfig, _address
+from uav_node.cycle_log import cycle_line
 from uav_node.executor import Executor
 from uav_node.failsafe import DEFAULT_TICK_FRACTION, FailsafeTimer
 from uav_node.failsafe import Action as FailsafeAction
@@ -143,14 +146,19 @@ class UavNode:
         self.stop_event.set()
 
     def _setup_logging(self) -> None:
+        """The text log to LOG_DIR/uav-<N>.log and to stderr (where docker compose logs and a supervisor look);
+        neither gets a caption or a command's text, which only the JSONL records hold."""
         d = Path(self.config.log_dir)
         d.mkdir(parents=True, exist_ok=True)
-        handler = logging.FileHandler(d / f"uav-{self.uav_id}.log")
-        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s %(message)s"))
+        fmt = logging.Formatter("%(asctime)s %(levelname)s %(name)s %(message)s")
+        handlers: list[logging.Handler] = [logging.FileHandler(d / f"uav-{self.uav_id}.log"),
+                                           logging.StreamHandler(sys.stderr)]
         root = logging.getLogger("privswarm")
-        root.addHandler(handler)
+        for handler in handlers:
+            handler.setFormatter(fmt)
+            root.addHandler(handler)
         root.setLevel(logging.INFO)
-        self._log_handler = handler
+        self._log_handlers = handlers
         self._records = open(d / f"uav-{self.uav_id}.jsonl", "a", encoding="utf-8")  # noqa: SIM115
 
     def write(self, record: dict) -> None:
@@ -612,6 +620,7 @@ class UavNode:
             while not self.stop_event.is_set():
                 rec = self.run_cycle()
                 self.write(rec)
+                log.info("uav-%d %s", self.uav_id, cycle_line(rec))
                 if rec.get("decision") == "mission_ended" and cfg.stop.on_mission_end:
                     self.request_stop(f"mission ended ({self.mission.end_reason})")
                     break
@@ -675,8 +684,11 @@ class UavNode:
                         "yield_events": list(self.executor.yield_log) if self.executor is not None else [],
                         **stats})
             self._records.close()
-        log.info("uav-%d: stopped (%s)", self.uav_id, self.stop_reason)
-        logging.getLogger("privswarm").removeHandler(getattr(self, "_log_handler", logging.NullHandler()))
+        log.info("uav-%d: stopped (%s)%s", self.uav_id, self.stop_reason,
+                 f", on shutdown {', '.join(shutdown_results)}" if shutdown_results else "")
+        for handler in getattr(self, "_log_handlers", []):
+            logging.getLogger("privswarm").removeHandler(handler)
+            handler.close()
 
 
 def _goes_home(text: str) -> bool:

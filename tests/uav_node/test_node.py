@@ -16,6 +16,7 @@ import json
 import math
 import os
 import random
+import re
 import shutil
 import signal
 import subprocess
@@ -754,6 +755,14 @@ def test_two_expert_nodes_fly_a_short_mission_over_signed_mavlink(tmp_path):
         assert last["decision"] == "mission_ended" and last["landed"]
         assert abs(last["position"][0] - home[i][0]) < 1.5 and abs(last["position"][1] - home[i][1]) < 1.5
         assert max(-r["position"][2] for r in cycles) > ALT - 0.6
+        # stderr (docker compose logs): one line per cycle with its kind and the guard's decision, and never a
+        # caption or a command's text (uav_node.cycle_log)
+        lines = re.findall(rf"uav-{i} cycle=(\d+) phase=\w+ decision=(\w+)(?: kind=(\w+))?(?: guard=(\w+))?",
+                           outs[i])
+        assert len(lines) == len(cycles), outs[i][-2000:]
+        assert any(d == g == "approved" and k == "takeoff" for _, d, k, g in lines), lines[:5]
+        assert not any(t in outs[i] for r in decided for t in (r["caption"], r["command"])), outs[i][-2000:]
+        assert f"uav-{i}: stopped (mission ended (landed))" in outs[i]
     print(f"\nexpert mission flown in {flight_s:.1f} s wall; cycles: "
           f"{[len([r for r in _records(root / 'logs', i) if r['type'] == 'cycle']) for i in range(2)]}")
 
