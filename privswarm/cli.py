@@ -265,21 +265,35 @@ def deploy_init(
     host: Annotated[list[str] | None, typer.Option("--host", help="Extra SubjectAltName as ROLE=HOSTNAME "
                                                    "(repeatable), as for keys init.",
                                                    metavar="ROLE=HOSTNAME")] = None,
+    split_to: Annotated[Path | None, typer.Option("--split-to", help="Also write each role's own files (and no "
+                                                  "other's) into SPLIT_TO/<role>/, for that role's host or "
+                                                  "container (parties.role_files).", file_okay=False)] = None,
+    owners: Annotated[bool, typer.Option("--owners", help="With --split-to: give each role's files to its uid "
+                                         "(parties.role_files.role_uid; needs root or CAP_CHOWN).")] = False,
 ) -> None:
     """Everything a deployment needs before its daemons start (docker compose's one-shot setup service)."""
     from parties.deployment import DeploymentError, prepare_deployment
+    from parties.role_files import split_deployment
     from parties.weights import WeightError
     from protocol.pki.deployment import PkiError
 
+    if owners and split_to is None:
+        raise typer.BadParameter("--owners needs --split-to", param_hint="--owners")
     try:
         files = prepare_deployment(directory, uavs, model_dir, hosts=_parse_host_options(host or []))
-    except (PkiError, WeightError, DeploymentError) as exc:
+        split = split_deployment(directory, split_to, uavs, owners=owners) if split_to is not None else {}
+    except (PkiError, WeightError, DeploymentError, OSError) as exc:
         typer.echo(f"privswarm deploy init: {exc}", err=True)
         raise typer.Exit(code=1) from exc
     for name, path in files.items():
         typer.echo(f"{name}: {path}")
-    typer.echo("Give each party only keys/<its role>/, keys/ca.pem, shares/party-<i>.safetensors and "
-               "shares/manifest.json; each UAV keys/uav-<i>/, keys/mavlink/uav-<i>.key, keys/ca.pem and uav-model/.")
+    for role, path in split.items():
+        typer.echo(f"{role}: its own files in {path}")
+    if not split:
+        typer.echo("Give each party only keys/<its role>/, keys/ca.pem, keys/deployment.json, "
+                   "shares/party-<i>.safetensors and shares/manifest.json; each UAV keys/uav-<i>/, "
+                   "keys/mavlink/uav-<i>.key, keys/swarm/swarm.key, keys/ca.pem, keys/deployment.json and "
+                   "uav-model/ (--split-to writes these sets).")
 
 
 def _print_report(report) -> None:

@@ -2,8 +2,9 @@
 
 `ComposeNetns` reads docker-compose.yml and runs, each in a network namespace of its own,
 
-- the one-shot `setup` service's command (`privswarm deploy init`, with the `deploy` volume at a temporary
-  directory; run once, before the network exists, since it needs none),
+- the one-shot `setup` service's command (`privswarm deploy init ... --split-to /roles --owners`, its volumes in
+  a temporary directory: each service's own files under work/roles/<service>, as in its `secrets-<service>`
+  volume; run once, before the network exists, since it needs none),
 - the three party services' commands exactly as the compose file gives them (`operator-station run --index i
   --config ...`, `compute-server run --config ...`) with deploy/compose/party.json (its volume paths moved to
   the temporary directory, and optionally a shorter op timeout), and
@@ -65,11 +66,16 @@ FIRST_NODE_HOST = 10
 FIRST_RELAY_HOST = 100
 ZENOH_PORT = 7447
 """The parties' zenoh port: docker-compose.yml's `expose: ["7447"]` and deploy/compose/party.json's addresses."""
-DEPLOY_VOLUME = "/deploy"
+SETUP_VOLUME = "/setup"
+ROLES_MOUNT = "/roles"
+SECRETS_MOUNT = "/secrets"
 DATA_VOLUME = "/data"
 CONFIG_MOUNT = "/etc/privswarm"
-"""Where docker-compose.yml mounts the `deploy` and `data` volumes and ./deploy/compose; moved to the work
-directory here (work/deploy, work/data, work/etc)."""
+MODEL_IN_IMAGE = "/opt/privswarm/model"
+"""Where docker-compose.yml mounts the setup's state, the role volumes (at /roles/<role> in the setup, at /secrets
+in the role's service), each service's data volume and ./deploy/compose, and where the setup image keeps the
+model; moved to the work directory here (work/setup, work/roles/<service>, work/data/<service>,
+work/etc/<service>; the model to share is the harness's model_dir, else the shipped one)."""
 ABSENT_HOST = 254
 """NET_PREFIX.254: what the name of a compose service this run does not start resolves to (e.g. uav-2 in a
 node's swarm peers when only uav-0 and uav-1 run).  No namespace has that address, so datagrams to it go
@@ -328,7 +334,7 @@ class ComposeNetns:
         self.ip = {s.name: f"{NET_PREFIX}.{FIRST_NODE_HOST + k}" for k, s in enumerate(self.services)}
         self.veth = {s.name: f"sw{k}" for k, s in enumerate(self.services)}  # the switch's end (in its namespace)
         self.links = self._links()
-        self.deploy = self.work / "deploy"
+        self.deploy = self.work / "setup"
         self.logs = self.work / "logs"
         self.procs: dict[str, subprocess.Popen] = {}
         self.clients: dict[str, UavClient] = {}
@@ -386,14 +392,18 @@ class ComposeNetns:
         return [str(c) for c in self.compose["services"][service]["command"]]
 
     def _run_setup(self) -> None:
-        """The compose `setup` service's command, its volume at work/deploy (plus --model if given)."""
-        cmd = [c.replace(DEPLOY_VOLUME, str(self.deploy)) if c.startswith(DEPLOY_VOLUME) else c
-               for c in self._compose_command("setup")]
+        """The compose `setup` service's command, its volumes in the work directory (the model: model_dir, else
+        the shipped one)."""
+        from command_model import DEFAULT_MODEL_DIR
+
+        model = str(self.model_dir if self.model_dir is not None else DEFAULT_MODEL_DIR)
+        cmd = [model if c == MODEL_IN_IMAGE else str(self.work / "roles") if c == ROLES_MOUNT else
+               str(self.deploy) if c == SETUP_VOLUME else c for c in self._compose_command("setup")]
         count = int(_option(cmd, "--uavs") or 0)
         if count < len(self.uav_services):
             raise ValueError(f"the setup service issues keys for {count} UAVs, fewer than {len(self.uav_services)}")
-        if self.model_dir is not None:
-            cmd += ["--model", str(self.model_dir)]
+        if "--model" not in cmd:
+            cmd += ["--model", model]
         out = subprocess.run([_script(cmd[0]), *cmd[1:]], capture_output=True, text=True, timeout=600,
                              env=self._env())
         (self.logs / "setup.log").write_text(out.stdout + out.stderr)
@@ -403,32 +413,36 @@ class ComposeNetns:
     def _env(self) -> dict[str, str]:
         return dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
 
-    def _moved(self, value: Any) -> Any:
-        """A compose path moved to the work directory: /deploy..., /data..., /etc/privswarm/... ."""
+    def _moved(self, value: Any, service: str) -> Any:
+        """A path as `service` sees it in its container, moved to the work directory: /secrets... (its role's
+        volume), /data... (its own), /etc/privswarm/... ."""
         if isinstance(value, str):
-            for mount, to in ((DEPLOY_VOLUME, self.deploy), (DATA_VOLUME, self.work / "data"),
-                              (CONFIG_MOUNT, self.work / "etc")):
+            for mount, to in ((SECRETS_MOUNT, self.work / "roles" / service),
+                              (DATA_VOLUME, self.work / "data" / service), (CONFIG_MOUNT, self.work / "etc" / service)):
                 if value == mount or value.startswith(mount + "/"):
                     return str(to) + value[len(mount):]
             return value
         if isinstance(value, dict):
-            return {k: self._moved(v) for k, v in value.items()}
+            return {k: self._moved(v, service) for k, v in value.items()}
         return value
 
-    def config_path(self, name: str) -> Path:
-        return self.work / "etc" / name
+    def config_path(self, service: str, name: str) -> Path:
+        return self.work / "etc" / service / name
 
     def _write_configs(self) -> None:
-        """deploy/compose/{party,node}.json with the volume paths moved (and the op timeout, if given)."""
+        """deploy/compose/{party,node}.json with each service's volume paths moved (and the op timeout, if given):
+        one copy per service, since each mounts its own volumes."""
         src = self.compose_path.parent / "deploy" / "compose"
-        party = self._moved(json.loads((src / "party.json").read_text()))
-        if self.op_timeout_s is not None:
-            party["op_timeout_s"] = self.op_timeout_s
-        node = self._moved(json.loads((src / "node.json").read_text()))
-        (self.work / "data").mkdir(parents=True, exist_ok=True)
-        self.config_path("party.json").parent.mkdir(parents=True, exist_ok=True)
-        self.config_path("party.json").write_text(json.dumps(party, indent=2))
-        self.config_path("node.json").write_text(json.dumps(node, indent=2))
+        for s in self.services:
+            name = {"party": "party.json", "uav": "node.json"}.get(s.kind)
+            (self.work / "data" / s.name).mkdir(parents=True, exist_ok=True)
+            if name is None:
+                continue
+            cfg = self._moved(json.loads((src / name).read_text()), s.name)
+            if s.kind == "party" and self.op_timeout_s is not None:
+                cfg["op_timeout_s"] = self.op_timeout_s
+            self.config_path(s.name, name).parent.mkdir(parents=True, exist_ok=True)
+            self.config_path(s.name, name).write_text(json.dumps(cfg, indent=2))
 
     def _ns(self, ns: str, *cmd: str) -> None:
         _run("ip", "netns", "exec", ns, *cmd)
@@ -480,9 +494,9 @@ class ComposeNetns:
             raise RuntimeError(f"relay did not start ({line!r}); log:\n{(self.logs / 'relay.log').read_text()}")
 
     def _service_command(self, service: Service) -> list[str]:
-        """The compose command, its config file (mounted at /etc/privswarm) at work/etc and its volume paths
-        (/deploy, /data) in the work directory."""
-        cmd = [self._moved(c) for c in service.command]
+        """The compose command, its config file (mounted at /etc/privswarm) at work/etc/<service> and its volume
+        paths (/secrets, /data) in the work directory."""
+        cmd = [self._moved(c, service.name) for c in service.command]
         return [_script(cmd[0]), *cmd[1:]]
 
     def log_path(self, service: str) -> Path:
@@ -530,7 +544,7 @@ class ComposeNetns:
             with open(self.log_path(s.name), "ab") as log:
                 proc = subprocess.Popen(
                     ["ip", "netns", "exec", self.ns[s.name], sys.executable, "-m", "scenarios.testbed.netns", "uav",
-                     "--config", str(self.config_path("node.json")), "--uav-id", str(s.index)],
+                     "--config", str(self.config_path(s.name, "node.json")), "--uav-id", str(s.index)],
                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log, text=True, cwd=self.work,
                     env=self._env(), preexec_fn=_die_with_parent)
             self.procs[s.name] = proc
@@ -543,7 +557,8 @@ class ComposeNetns:
         from scenarios.testbed.supervisor import StartupError, Supervisor, wait_for_text
 
         self.sup = Supervisor(env=self._env(), pid_file=self.work / "processes.json")
-        self.uav_logs.mkdir(parents=True, exist_ok=True)
+        for s in self.uav_services:
+            self.uav_records(s.index).parent.mkdir(parents=True, exist_ok=True)
         last = max(s.index for s in read_compose(self.compose_path)[1] if s.kind == "uav")
         try:
             sim = self.sup.start(self.sim.name, ["ip", "netns", "exec", self.ns[self.sim.name],
@@ -557,15 +572,16 @@ class ComposeNetns:
             self.sup.start(s.name, ["ip", "netns", "exec", self.ns[s.name], *self._service_command(s)],
                            self.log_path(s.name), cwd=self.work)
 
-    @property
-    def uav_logs(self) -> Path:
-        """Where the nodes write uav-N.jsonl (node.json's log_dir, /data/uav-logs, moved)."""
-        return Path(self._moved(json.loads(self.config_path("node.json").read_text())["log_dir"]))
+    def uav_records(self, uav: int) -> Path:
+        """Where node uav-N writes uav-N.jsonl (node.json's log_dir, /data/uav-logs, in its own data volume)."""
+        service = f"uav-{uav}"
+        log_dir = json.loads(self.config_path(service, "node.json").read_text())["log_dir"]
+        return Path(log_dir) / f"{service}.jsonl"
 
     @property
     def trace_path(self) -> Path:
         """The simulator's trace (its compose command's --trace, moved)."""
-        return Path(self._moved(_option(list(self.sim.command), "--trace")))
+        return Path(self._moved(_option(list(self.sim.command), "--trace"), self.sim.name))
 
     def dead_processes(self) -> list[str]:
         """The mission processes (swarm-sim, nodes) and parties that are no longer running, with their exits."""

@@ -73,7 +73,7 @@ def fly_until_commands_flown(h, timeout_s: float, progress_m: float = MIN_PROGRE
     started = time.monotonic()
     while True:
         for u in uavs:
-            recs, offsets[u] = read_new_lines(h.uav_logs / f"uav-{u}.jsonl", offsets[u])
+            recs, offsets[u] = read_new_lines(h.uav_records(u), offsets[u])
             watch.records[u] += recs
             if u not in watch.flown:
                 rec = first_flown(watch.records[u])
@@ -109,6 +109,6 @@ def read_all(h, watch: MissionWatch) -> MissionWatch:
     """Re-read every record and trace sample from the start (after the processes stopped)."""
     from scenarios.demo.metrics import read_jsonl
 
-    watch.records = {u: read_jsonl(h.uav_logs / f"uav-{u}.jsonl") for u in watch.records}
+    watch.records = {u: read_jsonl(h.uav_records(u)) for u in watch.records}
     watch.samples = [s for s in read_jsonl(Path(h.trace_path)) if s.get("type") == "sample"]
     return watch

@@ -1,20 +1,23 @@
 """docker-compose.yml: its topology matches the demo's process set, its commands are real CLIs, its configs validate.
 
-No Docker engine runs here, so the file is checked as data against the real code: every service's
-command is an installed console script whose subcommand accepts its options, the one-shot setup
-command really builds a deployment, and the config files it mounts pass the daemons' and the
-nodes' own validation with the addresses, ports and host names the compose file declares.
+The file is checked as data against the real code (scripts/compose_check.sh runs it on a Docker engine):
+every service's command is an installed console script whose subcommand accepts its options, the one-shot
+setup command really builds a deployment, and the config files it mounts pass the daemons' and the nodes'
+own validation with the addresses, ports and host names the compose file declares.  Who may read what:
+tests/system/test_compose_privilege.py.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 from pathlib import Path
 
 import pytest
 import yaml
 
+from command_model import DEFAULT_MODEL_DIR
 from parties.daemon import load_config as load_party_config
 from scenarios.demo.run import PARTY_NAMES
 from tests.harness.daemons import script
@@ -53,11 +56,21 @@ def test_each_service_command_is_an_installed_cli_that_accepts_its_options(name)
             assert word in help_text.stdout, f"{name}: {word} is not an option of {command[0]} {' '.join(sub)}"
 
 
+def setup_command(tmp_path: Path) -> list[str]:
+    """The setup service's command with its volumes in `tmp_path` (setup/, roles/) and the shipped model for the
+    setup image's copy; `--owners` only where this test may give files away (root)."""
+    command = SERVICES["setup"]["command"]
+    moved = {"/setup": str(tmp_path / "setup"), "/roles": str(tmp_path / "roles"),
+             "/opt/privswarm/model": str(DEFAULT_MODEL_DIR)}
+    args = [script(command[0]), *(moved.get(c, c) for c in command[1:])]
+    return args if os.geteuid() == 0 else [a for a in args if a != "--owners"]
+
+
 def test_the_setup_service_builds_a_deployment(tmp_path):
     command = SERVICES["setup"]["command"]
-    target = tmp_path / "deploy"
-    args = [script(command[0]), *command[1:3], str(target), *command[4:]]
-    done = subprocess.run(args, capture_output=True, text=True, timeout=300)
+    target = tmp_path / "setup"
+    assert command[3] == "/setup"
+    done = subprocess.run(setup_command(tmp_path), capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     n = int(_option(command, "--uavs"))
     for role in [*PARTY_NAMES.values(), *(f"uav-{i}" for i in range(n))]:
@@ -80,7 +93,7 @@ def test_party_and_node_configs_validate_and_agree_with_the_topology():
         health = " ".join(SERVICES[name]["healthcheck"]["test"])
         assert f"'127.0.0.1', {port}" in health and port in SERVICES[name]["expose"]
         assert cfg.bind.endswith(f":{port}") and not cfg.insecure
-        assert str(cfg.keys_dir).startswith("/deploy") and str(cfg.model_shares).startswith("/deploy")
+        assert str(cfg.keys_dir).startswith("/secrets/") and str(cfg.model_shares).startswith("/secrets/")
     node = load_node_config(CONFIG_DIR / "node.json")
     assert node.source == "secure" and node.parties is not None and list(node.parties.addresses) == addresses
     sim = SERVICES["swarm-sim"]["command"]
@@ -89,6 +102,8 @@ def test_party_and_node_configs_validate_and_agree_with_the_topology():
     assert _option(sim, "--bind") == "0.0.0.0"
     n = load_scenario(node.scenario).swarm.size
     assert {j: node.swarm.address(j) for j in range(n)} == {j: (f"uav-{j}", 15580) for j in range(n)}
-    for i in range(n):  # the node reads only what the setup service wrote into the shared volume
-        assert "deploy:/deploy:ro" in SERVICES[f"uav-{i}"]["volumes"]
-    assert "deploy:/deploy" in SERVICES["setup"]["volumes"]
+    for i in range(n):  # the node reads only what the setup service wrote into its own volume
+        assert f"secrets-uav-{i}:/secrets:ro" in SERVICES[f"uav-{i}"]["volumes"]
+        assert f"secrets-uav-{i}:/roles/uav-{i}" in SERVICES["setup"]["volumes"]
+    assert str(node.key_dir).startswith("/secrets/") and str(node.model_dir).startswith("/secrets/")
+    assert str(node.log_dir).startswith("/data/")

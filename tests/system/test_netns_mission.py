@@ -53,7 +53,7 @@ def test_the_mission_runs_the_compose_services_own_commands(mission):
         assert cmd[4].endswith("/" + s.command[0]) and len(cmd) - 4 == len(s.command)
         # the compose command, only its mounted paths moved to the work directory
         for ours, compose in zip(cmd[5:], s.command[1:], strict=True):
-            assert ours == compose or compose.startswith(("/deploy", "/data", "/etc/privswarm")), (ours, compose)
+            assert ours == compose or compose.startswith(("/secrets", "/data", "/etc/privswarm")), (ours, compose)
     for u in (s.index for s in h.uav_services):
         start = next(r for r in watch.records[u] if r.get("type") == "start")
         assert start["source"] == "secure" and start["mavlink"] == f"swarm-sim:{14580 + u}"
