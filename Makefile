@@ -18,6 +18,11 @@ $(STAMP): pyproject.toml
 	$(PIP) install --upgrade pip
 	$(PIP) install torch==2.13.0
 	$(PIP) install -e '.[test]'
+	# Flower for the federated baseline (pyproject's `federated` extra): its own pins would downgrade typer, rich,
+	# cryptography and packaging, and its FedAvg strategy needs none of them, so it goes in without its deps,
+	# beside the packages that `flwr.server.strategy` imports.
+	$(PIP) install 'protobuf>=5.28,<7' 'grpcio>=1.70,<2' 'iterators==0.0.2' 'pycryptodome>=3.18,<4' 'httpx>=0.28.1,<1'
+	$(PIP) install --no-deps 'flwr>=1.42,<2'
 	touch $(STAMP)
 
 test: venv
