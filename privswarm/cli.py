@@ -16,6 +16,7 @@ import typer
 from command_model import DEFAULT_MODEL_DIR
 from command_model.cli import eval_command, train_app
 from privswarm import __version__
+from scenarios.compare.cli import compare_command
 from scenarios.dataset.cli import app as dataset_app
 from scenarios.demo.cli import demo_command, report_command, scale_command
 from scenarios.sim.bench import bench_sim
@@ -58,6 +59,7 @@ app.command("eval")(eval_command)
 app.command("demo")(demo_command)
 app.command("scale")(scale_command)
 app.command("report")(report_command)
+app.command("compare")(compare_command)
 
 
 def _version_callback(value: bool) -> None:

@@ -17,6 +17,8 @@ import numpy as np
 from scenarios.demo.metrics import LATENCY_PARTS, MPC_PHASES, read_jsonl
 
 PLOTS = ("trajectories_3d.png", "formation_spacing.png", "latency_breakdown.png", "communication.png")
+DEFAULT_COMPARISON = Path("bench-results/compare/comparison.json")
+"""Where `privswarm compare` writes its figures: Table III's other approaches, when present."""
 
 
 def _fmt(v: Any, digits: int = 1, unit: str = "") -> str:
@@ -213,8 +215,23 @@ def end_of_run_lines(m: dict) -> list[str]:
     return [done, cycle, agree]
 
 
-def write_report(report_dir: Path, metrics: dict) -> Path:
-    """Write metrics.json, cycles.json, the plots of the first mission and report.md; returns report.md's path."""
+def comparison_section(path: Path | None) -> list[str]:
+    """Table III's other approaches (plaintext, DP, DP-SGD, FedAvg, MPC) from `privswarm compare`, if it has run:
+    measured in that run on test captions, not on this mission's, and said so."""
+    if path is None or not Path(path).exists():
+        return []
+    from scenarios.compare.table import footnote, table3
+
+    comparison = json.loads(Path(path).read_text())
+    return ["", f"Table III, every approach (`privswarm compare`, {path}: its own run on "
+            f"{comparison['captions']} test captions, not this mission's):", "", table3(comparison), "",
+            footnote(comparison), ""]
+
+
+def write_report(report_dir: Path, metrics: dict, comparison: Path | None = DEFAULT_COMPARISON) -> Path:
+    """Write metrics.json, cycles.json, the plots of the first mission and report.md; returns report.md's path.
+
+    `comparison` is a `privswarm compare` comparison.json whose Table III rows are appended when it exists."""
     from uav_node.world.scenario import load_scenario
 
     report_dir = Path(report_dir)
@@ -270,6 +287,7 @@ def write_report(report_dir: Path, metrics: dict) -> Path:
                   "", "Table II (this swarm size):", "", TABLE2_HEAD, table2_row(m), "",
                   "Table III (same run):", "", _table3(m), ""]
         lines += [f"![{p}]({p})" for p in plots]
+    lines += comparison_section(comparison)
     path = report_dir / "report.md"
     path.write_text("\n".join(lines) + "\n")
     return path
