@@ -51,14 +51,15 @@ def upload_bytes(onehot: torch.Tensor) -> int:
     return sum(m.upload_bytes() for m in io.client_share_bits(onehot, b"\0" * 16, 0))
 
 
-def secure_commands(model_dir: Path, captions: list[str]) -> dict:
-    """The parties' command for each caption (one left-padded batch), with wall time, rounds and bytes."""
+BATCH = 4
+"""Captions per secure batch: the demo's swarm of four UAVs (the daemons batch a swarm's requests)."""
+
+
+def _secure_batch(config, weights, tokenizer, captions: list[str]) -> dict:
+    """One left-padded batch under MPC: its commands, wall time, rounds and bytes."""
     from parties.gpt2 import usable_steps
-    from parties.weights import load_hf_gpt2
     from protocol.mpc.runner import run_local
 
-    config, weights = load_hf_gpt2(model_dir)
-    tokenizer = load_tokenizer(model_dir)
     eos_id = tokenizer.convert_tokens_to_ids(EOS_TOKEN)
     prompts = tokenizer([c + COMMAND_TOKEN for c in captions], add_special_tokens=False)["input_ids"]
     lengths = [len(p) for p in prompts]
@@ -73,11 +74,28 @@ def secure_commands(model_dir: Path, captions: list[str]) -> dict:
     for k, ids in enumerate(results[0]["tokens"]):
         ids = ids[: usable_steps(lengths[k], config.n_positions)]
         texts.append(tokenizer.decode(ids[: ids.index(eos_id)] if eos_id in ids else ids))
-    uploads = [upload_bytes(torch.nn.functional.one_hot(torch.tensor(p), config.vocab_size)) for p in prompts]
+    return {"commands": texts, "decode_steps": max_new, "wall_s": max(r["seconds"] for r in results),
+            "rounds": max(r["rounds"] for r in results), "party_bytes": sum(r["bytes"] for r in results),
+            "upload_bytes": sum(upload_bytes(torch.nn.functional.one_hot(torch.tensor(p), config.vocab_size))
+                                for p in prompts),
+            "download_bytes": sum(r["to_client_bytes"] for r in results)}
+
+
+def secure_commands(model_dir: Path, captions: list[str], batch: int = BATCH) -> dict:
+    """The parties' command for each caption, in batches of `batch` in caption order, with each batch's wall time,
+    rounds and bytes (per command: the totals over the captions)."""
+    from parties.weights import load_hf_gpt2
+
+    config, weights = load_hf_gpt2(model_dir)
+    tokenizer = load_tokenizer(model_dir)
+    batches = [_secure_batch(config, weights, tokenizer, captions[i:i + batch])
+               for i in range(0, len(captions), batch)]
     n = len(captions)
-    return {"commands": texts, "batch": n, "decode_steps": max_new,
-            "wall_s": max(r["seconds"] for r in results),
-            "rounds": max(r["rounds"] for r in results),
-            "party_bytes_per_command": sum(r["bytes"] for r in results) / n,
-            "uav_upload_bytes_per_command": sum(uploads) / n,
-            "uav_download_bytes_per_command": sum(r["to_client_bytes"] for r in results) / n}
+    return {"commands": [c for b in batches for c in b["commands"]], "batch": batch, "batches": len(batches),
+            "decode_steps": [b["decode_steps"] for b in batches],
+            "batch_wall_s": [b["wall_s"] for b in batches],
+            "wall_s": float(sorted(b["wall_s"] for b in batches)[len(batches) // 2]),
+            "rounds": [b["rounds"] for b in batches],
+            "party_bytes_per_command": sum(b["party_bytes"] for b in batches) / n,
+            "uav_upload_bytes_per_command": sum(b["upload_bytes"] for b in batches) / n,
+            "uav_download_bytes_per_command": sum(b["download_bytes"] for b in batches) / n}

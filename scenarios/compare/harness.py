@@ -91,6 +91,7 @@ def per_command_ms(model, tokenizer, captions: list[str]) -> list[float]:
     """Wall ms of generating each caption's command alone (batch 1), as a server or a UAV serves one request."""
     from command_model.generate import generate_commands
 
+    generate_commands(model, tokenizer, captions[:2], batch_size=1)  # warm-up: first calls pay for lazy set-up
     times = []
     for c in captions:
         t0 = time.perf_counter()
@@ -196,7 +197,7 @@ def run_compare(cfg: CompareConfig) -> dict:
         from command_model.baselines.secure_row import secure_commands
 
         k = min(cfg.secure_captions, len(captions))
-        _log(f"MPC: {k} captions under 3-party secret sharing, every decode step (slow)")
+        _log(f"MPC: {k} captions under 3-party secret sharing in batches of 4, every decode step (slow)")
         sec = secure_commands(Path(cfg.model), captions[:k])
         agree = sum(a == b for a, b in zip(sec["commands"], plain[:k], strict=True))
         out["rows"]["mpc"] = score(sec["commands"], refs[:k], embedder) | {
@@ -206,7 +207,7 @@ def run_compare(cfg: CompareConfig) -> dict:
             "agreement_with_plaintext": agree, "agreement_of": k,
             "plaintext_mirror_exact_match_all": out["rows"]["plaintext"]["exact_match"],
             "secure": {key: v for key, v in sec.items() if key != "commands"}}
-        _log(f"MPC: {agree}/{k} equal to plaintext, batch wall {sec['wall_s']:.1f} s")
+        _log(f"MPC: {agree}/{k} equal to plaintext, median batch wall {sec['wall_s']:.1f} s")
 
     out["load_average"] = {"start": load_start, "end": os.getloadavg()}
     out["wall_s"] = round(time.monotonic() - started, 1)

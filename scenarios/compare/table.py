@@ -87,8 +87,10 @@ def rows(comparison: dict) -> list[tuple[str, str, dict]]:
                     r["fedavg"]))
     if "mpc" in r:
         m = r["mpc"]
-        out.append((f"MPC (3 parties, in-process, batch {m['secure']['batch']}, {m['secure']['decode_steps']} "
-                    f"decode steps; {m['agreement_with_plaintext']}/{m['agreement_of']} = plaintext)", "mpc", m))
+        steps = sorted(set(m["secure"]["decode_steps"]))
+        out.append((f"MPC (3 parties, in-process, {m['secure']['batches']} batches of {m['secure']['batch']}, "
+                    f"{'/'.join(map(str, steps))} decode steps; {m['agreement_with_plaintext']}/{m['agreement_of']} "
+                    "= plaintext)", "mpc", m))
     return out
 
 
@@ -119,7 +121,7 @@ def footnote(comparison: dict) -> str:
         m = r["mpc"]
         parts.append(f"The MPC row's accuracy is over its first {m['n']} captions (the plaintext mirror with the "
                      f"same functions gives {m['plaintext_mirror_exact_match_all']:.3f} on all "
-                     f"{comparison['captions']}); its latency is the batch's wall time (every UAV of the batch "
+                     f"{comparison['captions']}); its latency is the median batch's wall time (every UAV of a batch "
                      "waits for all of it), bytes are party-to-party plus the UAV's upload and download.")
     if "fedavg" in r:
         t = r["fedavg"]["training"]

@@ -27,7 +27,7 @@ def _comparison() -> dict:
                 "model_bytes": 10}
     mpc = _figures(1.0, n=4) | {"agreement_with_plaintext": 4, "agreement_of": 4,
                                 "plaintext_mirror_exact_match_all": 0.97,
-                                "secure": {"batch": 4, "decode_steps": 39}, "bytes_per_command": 2.5e8}
+                                "secure": {"batch": 4, "batches": 1, "decode_steps": [39]}, "bytes_per_command": 2.5e8}
     return {"captions": 10, "config": {"latency_captions": 5}, "measured_at": "now",
             "machine": {"cpu": "cpu", "cores": 2}, "load_average": {"start": [1, 2, 3], "end": [4, 5, 6]},
             "dp_inference_sweep": sweep,
