@@ -6,8 +6,9 @@ anything: the shared token ids go back to the UAV, which alone reconstructs them
 public is the prompt's length (the batch's shapes) and the model.
 
 Rounds (the README's protocol table): the embedding's one-hot product 1; per block a linear map with its truncation
-2 each (four of them), the scores' product with the public 1/L folded into its truncation 2, the attention's and the
-MLP's ReLU 10 each, the weights-times-values product 2: 32 per block; the head 2; with copy heads, their query and
+2 each (four of them), the scores' product 2, the attention's and the MLP's ReLU 10 each, the weights-times-values
+product 2 (the public 1/L is applied to its output as an integer, dropped by the projection's truncation): 32 per
+block; the head 2; with copy heads, their query and
 key maps 2 each, the scores 2, their ReLU 10 and the product with the public map of the prompt's one-hot 1 (no
 truncation: the map is 0/1 at frac 0); the argmax over the head's outputs by the tournament's cost model.
 """
@@ -39,20 +40,32 @@ def length_multipliers(inv_len: torch.Tensor) -> torch.Tensor:
     return torch.round(inv_len * 2.0**ATTN_SCALE_BITS).to(RING_DTYPE)
 
 
-def relu_attention_weights(q: AShare, k: AShare, mult: torch.Tensor, mask: torch.Tensor) -> AShare:
-    """ReLU(q k^T) * mult / 2^ATTN_SCALE_BITS where `mask` (bool, broadcast over the scores) is True, else 0.
-
-    q (..., Tq, d) and k (..., Tk, d) share a scale F; mult (..., Tq) holds public integers (round(2^K / L) for the
-    lean model). The product is not truncated on its own: times the integer it is truncated once by F + K (2 rounds),
-    then ReLU (10 rounds). Within one ulp of the exact value before the ReLU, which is exact; needs
-    |q k^T| * mult * 2^(2F) < 2^62 (protocol.mpc.ring.TRUNC_SAFE_BITS)."""
+def relu_attention_unscaled(q: AShare, k: AShare, v: AShare, mask: torch.Tensor) -> AShare:
+    """ReLU(q k^T) v over the keys where `mask` is True, each product truncated to frac F (2 + 10 + 2 rounds); the
+    1/L is applied after it (`_scaled_linear`). Folding 1/L into the scores' truncation instead bounds
+    |q k^T| * round(2^K / L) by 2^26, which a first token's score against itself (L = 1, so times 2^12) passed in
+    about 1 % of real captions, and the wrapped truncation gave that row garbage; here the bounds are
+    |q k^T| < 2^26 and |ReLU(q k^T) v| < 2^26 (about 45,000 and a few hundred thousand at most on the test captions)."""
     party = q.party
     with party.label("scores"):
-        z = arith.additive_matmul(q, k.transpose(-1, -2)) * mult[..., None]
-        scores = arith.truncate_additive(party, z, k.frac + ATTN_SCALE_BITS, q.frac)
+        scores = arith.matmul(q, k.transpose(-1, -2))
     weights = compare.relu(scores)
     keep = mask.to(RING_DTYPE)
-    return AShare(party, weights.a * keep, weights.b * keep, weights.frac)
+    weights = AShare(party, weights.a * keep, weights.b * keep, weights.frac)
+    return arith.matmul(weights, v)
+
+
+def _scaled_linear(ctx: AShare, mult: torch.Tensor, w: Weight, b: Weight) -> AShare:
+    """(ctx * round(2^K / L) / 2^K) @ w + b, the integer applied locally (exact) and 2^K dropped by the product's own
+    truncation, so the 1/L costs no round. Needs |result| < 2^(62 - 2F - K) = 2^14 (a block's attention output,
+    a few hundred at most)."""
+    frac = ctx.frac
+    scaled = AShare(ctx.party, ctx.a * mult[..., None], ctx.b * mult[..., None], frac + ATTN_SCALE_BITS)
+    if isinstance(w, AShare):
+        y = arith.matmul(scaled, w, out_frac=frac)
+    else:
+        y = arith.rescale(arith.matmul_public(scaled, w), frac)
+    return y + arith.operand(b)
 
 
 @dataclass
@@ -108,11 +121,10 @@ class SecureLean:
             if c.attention == "softmax":
                 scores = arith.matmul(q, k.transpose(-1, -2))  # 1/sqrt(d_h) is in the query columns
                 ctx = nonlinear.attention(scores, v, mask=mask[:, None])  # softmax(scores) v
-            else:
-                weights = relu_attention_weights(q, k, mult[:, None, :], mask[:, None])
-                ctx = arith.matmul(weights, v)
-            ctx = ctx.permute(0, 2, 1, 3).reshape(bsz, n_q, d)
-            return x + arith.linear(ctx, self.w(p + "proj.weight"), self.w(p + "proj.bias"))
+                ctx = ctx.permute(0, 2, 1, 3).reshape(bsz, n_q, d)
+                return x + arith.linear(ctx, self.w(p + "proj.weight"), self.w(p + "proj.bias"))
+            ctx = relu_attention_unscaled(q, k, v, mask[:, None]).permute(0, 2, 1, 3).reshape(bsz, n_q, d)
+            return x + _scaled_linear(ctx, mult, self.w(p + "proj.weight"), self.w(p + "proj.bias"))
 
     def _mlp(self, i: int, x: AShare) -> AShare:
         p = f"h.{i}."

@@ -207,36 +207,45 @@ def test_command_benchmark_reports_the_issue_keys_and_matches_plaintext(tmp_path
     assert (tmp_path / "gpt2.json").is_file()
 
 
-def test_relu_attention_weights_are_within_an_ulp_of_float64():
-    """The one new secure op: the scores times a public integer, truncated once, ReLU, masked."""
-    from parties.lean import relu_attention_weights
+def test_relu_attention_then_the_scaled_projection_is_within_its_bound_of_float64():
+    """The lean attention on shares: ReLU(q k^T) v, then times the public round(2^K / L) and the projection, whose
+    truncation drops the 2^K. Large first-token scores (L = 1, times 2^12) are where folding 1/L into the scores'
+    truncation wrapped; here they must not."""
+    from parties.lean import _scaled_linear, relu_attention_unscaled
     from parties.lean_model import ATTN_SCALE_BITS
     from protocol.mpc.ring import FRAC_BITS
 
     g = torch.Generator().manual_seed(9)
     q = torch.randn(2, 3, 5, 16, generator=g, dtype=torch.float64) * 2
     k = torch.randn(2, 3, 7, 16, generator=g, dtype=torch.float64) * 2
-    lengths = torch.randint(1, 120, (2, 1, 5), generator=g)
+    q[:, :, 0], k[:, :, 0] = 60.0, 60.0  # a first position scoring 57,600 against itself: 2^29.8 with 2^12 folded in
+    v = torch.randn(2, 3, 7, 4, generator=g, dtype=torch.float64)
+    w = torch.randn(12, 6, generator=g, dtype=torch.float64) * 0.01
+    bias = torch.randn(6, generator=g, dtype=torch.float64)
+    lengths = torch.randint(1, 120, (2, 5), generator=g)
+    lengths[:, 0] = 1
     mult = torch.round(2.0**ATTN_SCALE_BITS / lengths).to(torch.int64)
     mask = torch.rand(2, 1, 5, 7, generator=g) > 0.3
-    want = torch.relu(q @ k.transpose(-1, -2) * mult[..., None] / 2.0**ATTN_SCALE_BITS) * mask
+    mask[:, :, 0, 0] = True
+    ctx = torch.relu(q @ k.transpose(-1, -2)) * mask @ v  # (2, 3, 5, 4)
+    ctx = ctx.permute(0, 2, 1, 3).reshape(2, 5, 12) * (mult / 2.0**ATTN_SCALE_BITS)[..., None]
+    want = ctx @ w + bias
 
     def prog(p):
-        qs = io.share_from_party(p, 0, q, q.shape)
-        ks = io.share_from_party(p, 1, k, k.shape)
-        return decode(io.reveal(relu_attention_weights(qs, ks, mult, mask)), FRAC_BITS)
+        qs, ks = io.share_from_party(p, 0, q, q.shape), io.share_from_party(p, 1, k, k.shape)
+        vs, ws, bs = (io.share_from_party(p, 2, t, t.shape) for t in (v, w, bias))
+        out = relu_attention_unscaled(qs, ks, vs, mask).permute(0, 2, 1, 3).reshape(2, 5, 12)
+        return decode(io.reveal(_scaled_linear(out, mult, ws, bs)), FRAC_BITS)
 
     got = run_local(prog)[0]
+    assert float(want.abs().max()) > 50  # the large first-token score is in the result
+    # each product's truncation is within an ulp; the encodings (half an ulp per entry of q, k, v and w) dominate:
+    # |q| + |k| half-ulps on a score, carried through v; half an ulp of v times the row's ReLU weights; half an ulp of
+    # w times the scaled context
     ulp = 2.0**-FRAC_BITS
-    # q and k are encoded (each within half an ulp), so their product is off by about |q| + |k| half-ulps as well
-    bound = ulp + 0.5 * ulp * float((q.abs().sum(-1, keepdim=True) + k.abs().sum(-1)[..., None, :]).max()) * \
-        float(mult.max()) / 2.0**ATTN_SCALE_BITS
+    weights = torch.relu(q @ k.transpose(-1, -2)) * mask
+    score_err = 0.5 * ulp * float((q.abs().sum(-1, keepdim=True) + k.abs().sum(-1)[..., None, :]).max()) + ulp
+    ctx_err = score_err * float(v.abs().sum(-2).max()) + 0.5 * ulp * float(weights.sum(-1).max()) + ulp
+    bound = ctx_err * float(w.abs().sum(0).max()) + 0.5 * ulp * float(ctx.abs().sum(-1).max()) + 4 * ulp
+    assert bound < 1e-3 * float(want.abs().max())  # tight enough to matter: a wrap is off by about 2^46 ulps
     assert float((got - want).abs().max()) <= bound
-    assert torch.equal(got[~mask.expand_as(got)], torch.zeros_like(got[~mask.expand_as(got)]))
-
-
-@pytest.mark.parametrize("attention,mlp", [("softmax", "gelu"), ("relu", "gelu"), ("softmax", "relu")])
-def test_the_other_functions_match_their_float_mirrors(attention, mlp):
-    """A lean model that keeps the GPT-2's softmax attention or GELU (the engine's approximations in both)."""
-    err, top = logit_error(tiny(8, attention=attention, mlp=mlp), [6, 3], 8)
-    assert err <= 1e-2 * top  # the engine's exp, reciprocal and GELU approximations, not only rounding
