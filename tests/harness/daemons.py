@@ -22,12 +22,14 @@ from __future__ import annotations
 import atexit
 import contextlib
 import ctypes
+import json
 import os
 import queue
 import re
 import signal
 import subprocess
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -385,6 +387,24 @@ def reconstruct(replies: list[Reply], request_id: bytes) -> dict[str, torch.Tens
 
 def error_reasons(replies: list[Reply]) -> dict[int, str]:
     return {r.party: messages.decode_error(r.payload).reason for r in replies if r.kind == "err"}
+
+
+@contextlib.contextmanager
+def running(root: Path, config: dict | None = None, **kwargs: Any) -> Iterator[Daemons]:
+    """Daemons started for a test module's fixture, with `config` as their daemon config file when given, and
+    closed on the way out whatever happened."""
+    extra = tuple(kwargs.pop("extra_args", ()))
+    if config is not None:
+        path = Path(root) / "daemon.json"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(config))
+        extra = ("--config", str(path), *extra)
+    d = Daemons(root, extra_args=extra, **kwargs)
+    try:
+        d.start()
+        yield d
+    finally:
+        d.close()
 
 
 def warm_client(d: Daemons, name: str = "uav-0"):

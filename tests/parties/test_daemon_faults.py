@@ -32,12 +32,12 @@ from protocol.net import messages
 from protocol.net import zenoh_config as zc
 from tests.harness.daemons import (
     Collector,
-    Daemons,
     RawClient,
     error_reasons,
     join_message,
     make_request,
     reconstruct,
+    running,
     split_message,
     warm_client,
 )
@@ -52,16 +52,10 @@ pytestmark = pytest.mark.timeout(120)
 
 @pytest.fixture(scope="module")
 def daemons(tmp_path_factory):
-    root = tmp_path_factory.mktemp("faults")
-    config = root / "daemon.json"
-    config.write_text(json.dumps({"arrival_deadline_s": ARRIVAL_DEADLINE_S,
-                                  "max_ops_input_elements": LONG_CALL_ELEMENTS}))
-    d = Daemons(root, uavs=2, op_timeout=OP_TIMEOUT_S, serve_ops_to_uavs=True, extra_args=("--config", str(config)))
-    try:
-        d.start()
+    config = {"arrival_deadline_s": ARRIVAL_DEADLINE_S, "max_ops_input_elements": LONG_CALL_ELEMENTS}
+    with running(tmp_path_factory.mktemp("faults"), config, uavs=2, op_timeout=OP_TIMEOUT_S,
+                 serve_ops_to_uavs=True) as d:
         yield d
-    finally:
-        d.close()
 
 
 @pytest.fixture(scope="module")

@@ -9,7 +9,6 @@ again once it is back.  The simulator's SIGTERM (exit 0 with its report) is here
 
 from __future__ import annotations
 
-import json
 import re
 import signal
 import subprocess
@@ -19,7 +18,7 @@ import pytest
 import torch
 
 from protocol.mpc.ring import decode, encode
-from tests.harness.daemons import Daemons, script, warm_client
+from tests.harness.daemons import running, script, warm_client
 from tests.parties.test_daemon_faults import LONG_CALL_ELEMENTS, _start_long_call, assert_serves
 from uav_node.links.mpc_client import MpcRequestError
 
@@ -31,15 +30,9 @@ pytestmark = pytest.mark.timeout(180)
 
 @pytest.fixture(scope="module")
 def daemons(tmp_path_factory):
-    root = tmp_path_factory.mktemp("shutdown")
-    config = root / "daemon.json"
-    config.write_text(json.dumps({"max_ops_input_elements": LONG_CALL_ELEMENTS}))
-    d = Daemons(root, uavs=1, op_timeout=OP_TIMEOUT_S, serve_ops_to_uavs=True, extra_args=("--config", str(config)))
-    try:
-        d.start()
+    with running(tmp_path_factory.mktemp("shutdown"), {"max_ops_input_elements": LONG_CALL_ELEMENTS}, uavs=1,
+                 op_timeout=OP_TIMEOUT_S, serve_ops_to_uavs=True) as d:
         yield d
-    finally:
-        d.close()
 
 
 @pytest.fixture(scope="module")

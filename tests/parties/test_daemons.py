@@ -20,7 +20,7 @@ import torch
 
 from protocol.mpc import approx
 from protocol.mpc.ring import FRAC_BITS, decode, encode
-from tests.harness.daemons import Collector, Daemons, warm_client
+from tests.harness.daemons import Collector, running, warm_client
 from uav_node.links.mpc_client import MpcRequestError
 
 ULP = 2.0**-FRAC_BITS
@@ -29,12 +29,8 @@ pytestmark = pytest.mark.timeout(120)
 
 @pytest.fixture(scope="module")
 def daemons(tmp_path_factory):
-    d = Daemons(tmp_path_factory.mktemp("daemons"), uavs=2, serve_ops_to_uavs=True)
-    try:
-        d.start()
+    with running(tmp_path_factory.mktemp("daemons"), uavs=2, serve_ops_to_uavs=True) as d:
         yield d
-    finally:
-        d.close()
 
 
 @pytest.fixture(scope="module")
